@@ -1,0 +1,327 @@
+"""Composite-transportation Gaussian mixture reduction inside one block (ALGORITHM.md §3).
+
+A block is a padded mixture of s Gaussians (means, covariances, weights, validity mask)
+reduced to at most m components, of which the first `quota` are used. The loop is
+Lloyd-like: assign every Gaussian to its cheapest component, move every component to the
+cost's barycentre of what it received, repeat until the objective stops falling. Every
+function has fixed shapes and is pure, so blocks go through `jax.vmap` and `jax.lax.map`,
+and another program can call them inside its own `jax.jit`. Arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+Cost = Literal["frobenius", "kl"]
+_BIG = 1e30  # cost of an unused component: finite, so sums stay finite
+
+
+@dataclasses.dataclass(frozen=True)
+class GMRConfig:
+    """Settings of the per-block reduction loop (hashable: static under jit).
+
+    Attributes:
+      cost: "frobenius" (the released code's: |mu - mu'|^2 + |Sigma - Sigma'|_F^2) or
+        "kl" (KL(phi_i || phi~_j), the CTD paper's canonical cost; scale-free).
+      covariance_update: "auto" uses the cost's exact barycentre (mean of covariances for
+        frobenius, moment matching for kl); "moment" forces moment matching (the law of
+        total variance, so merged Gaussians cover their members), "mean" forces the mean
+        of covariances. Only "auto" guarantees a non-increasing objective.
+      max_iters: iteration cap per block (reference: 100).
+      rtol: stop when |L_prev - L| <= max(atol, rtol * L_prev).
+      atol: absolute tolerance on the block's objective with weights normalised to sum 1
+        (the reference uses atol=1e-5, rtol=0; that depends on the scene's units).
+    """
+
+    cost: Cost = "frobenius"
+    covariance_update: Literal["auto", "mean", "moment"] = "auto"
+    max_iters: int = 100
+    rtol: float = 1e-4
+    atol: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.cost not in ("frobenius", "kl"):
+            raise ValueError(f"cost must be 'frobenius' or 'kl', got {self.cost!r}")
+        if self.covariance_update not in ("auto", "mean", "moment"):
+            raise ValueError(f"covariance_update must be auto, mean or moment, "
+                             f"got {self.covariance_update!r}")
+        if self.max_iters < 1:
+            raise ValueError(f"max_iters must be at least 1, got {self.max_iters}")
+        if self.rtol < 0 or self.atol < 0:
+            raise ValueError("tolerances must be non-negative")
+
+    @property
+    def moment_matching(self) -> bool:
+        """Whether component covariances include the spread of their members' means."""
+        if self.covariance_update == "auto":
+            return self.cost == "kl"
+        return self.covariance_update == "moment"
+
+
+class BlockResult(NamedTuple):
+    """The reduced mixture of one block (leading batch axes are added by vmap).
+
+    Attributes:
+      means: (m, 3) component means.
+      covs: (m, 3, 3) component covariances.
+      weights: (m,) component weights (sums of their members' weights).
+      assignment: (s,) component index of each input Gaussian (0 for padding rows).
+      nearest: (m,) block-local index of the input Gaussian cheapest to each component
+        (the donor of its appearance in the reference recipe).
+      objective: () final objective sum_i w_i c(phi_i, phi~_a(i)), in input weight units.
+      iterations: () assignment/update rounds run.
+      reseeded: () times an empty component was moved to the worst-served Gaussian.
+      history: (max_iters,) objective at each round, NaN after the last one.
+    """
+
+    means: jax.Array
+    covs: jax.Array
+    weights: jax.Array
+    assignment: jax.Array
+    nearest: jax.Array
+    objective: jax.Array
+    iterations: jax.Array
+    reseeded: jax.Array
+    history: jax.Array
+
+
+# Covariances travel as 6-vectors [xx, yy, zz, xy, xz, yz]. Costs and barycentres are
+# written as short unrolled loops over these few features: XLA:CPU fuses them into one
+# elementwise pass over the (s, m) pairs, 10-20x faster than small batched matmuls,
+# Cholesky or LAPACK calls under vmap.
+_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+_OFF_DIAGONAL = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)  # multiplicity of each entry in a 3x3 sum
+
+
+def to_sym6(covs: jax.Array) -> jax.Array:
+    """(..., 6) upper-triangle entries [xx, yy, zz, xy, xz, yz] of (..., 3, 3) matrices."""
+    return jnp.stack([covs[..., i, j] for i, j in _PAIRS], axis=-1)
+
+
+def from_sym6(v: jax.Array) -> jax.Array:
+    """(..., 3, 3) symmetric matrices from (..., 6) upper-triangle entries."""
+    xx, yy, zz, xy, xz, yz = (v[..., k] for k in range(6))
+    return jnp.stack([jnp.stack([xx, xy, xz], -1), jnp.stack([xy, yy, yz], -1),
+                      jnp.stack([xz, yz, zz], -1)], -2)
+
+
+def _cholesky6(v: jax.Array) -> tuple[jax.Array, ...]:
+    """Closed-form Cholesky factor (L00, L10, L20, L11, L21, L22) of (..., 6) SPD matrices.
+
+    Pivots are floored at 1e-10 of the trace so that float32 round-off on a nearly flat
+    Gaussian cannot take the square root of a negative number.
+    """
+    xx, yy, zz, xy, xz, yz = (v[..., k] for k in range(6))
+    floor = 1e-10 * (xx + yy + zz) + jnp.finfo(v.dtype).tiny
+    l00 = jnp.sqrt(jnp.maximum(xx, floor))
+    l10, l20 = xy / l00, xz / l00
+    l11 = jnp.sqrt(jnp.maximum(yy - l10 * l10, floor))
+    l21 = (yz - l20 * l10) / l11
+    l22 = jnp.sqrt(jnp.maximum(zz - l20 * l20 - l21 * l21, floor))
+    return l00, l10, l20, l11, l21, l22
+
+
+def sym6_logdet(v: jax.Array) -> jax.Array:
+    """(...,) log-determinants of SPD matrices given as 6-vectors."""
+    l00, _, _, l11, _, l22 = _cholesky6(v)
+    return 2.0 * (jnp.log(l00) + jnp.log(l11) + jnp.log(l22))
+
+
+def sym6_inverse(v: jax.Array) -> jax.Array:
+    """(..., 6) inverses of SPD matrices given as 6-vectors, via the Cholesky factor."""
+    l00, l10, l20, l11, l21, l22 = _cholesky6(v)
+    # M = L^-1 (lower triangular), then P = M^T M.
+    m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    m10 = -l10 * m00 * m11
+    m21 = -l21 * m11 * m22
+    m20 = (l10 * l21 - l11 * l20) * m00 * m11 * m22
+    return jnp.stack([m00 * m00 + m10 * m10 + m20 * m20, m11 * m11 + m21 * m21, m22 * m22,
+                      m10 * m11 + m20 * m21, m20 * m22, m21 * m22], -1)
+
+
+def _pairwise(a: jax.Array, b: jax.Array) -> list[jax.Array]:
+    """Per-feature (s, m) differences a_i - b_j of (s, k) and (m, k) arrays."""
+    return [a[:, k][:, None] - b[:, k][None, :] for k in range(a.shape[1])]
+
+
+def cost_matrix(means: jax.Array, covs6: jax.Array, comp_means: jax.Array,
+                comp_covs6: jax.Array, cost: Cost) -> jax.Array:
+    """(s, m) cost c(phi_i, phi~_j) between s Gaussians and m components.
+
+    Args:
+      means: (s, 3); covs6: (s, 6) covariances as `to_sym6`; comp_means: (m, 3);
+      comp_covs6: (m, 6).
+      cost: "frobenius" (|mu_i - mu_j|^2 + |Sigma_i - Sigma_j|_F^2) or
+        "kl" (KL(phi_i || phi~_j)).
+    """
+    chex.assert_rank([means, covs6, comp_means, comp_covs6], 2)
+    chex.assert_axis_dimension_gt(covs6, 1, 5)
+    diff = _pairwise(means, comp_means)
+    if cost == "frobenius":
+        total = sum(d * d for d in diff)
+        for k, d in enumerate(_pairwise(covs6, comp_covs6)):
+            total = total + _OFF_DIAGONAL[k] * d * d
+        return total
+    if cost == "kl":
+        prec = sym6_inverse(comp_covs6)
+        total = jnp.zeros(diff[0].shape, means.dtype)
+        for k, (i, j) in enumerate(_PAIRS):
+            # tr(P Sigma_i) + (mu_i - mu~)^T P (mu_i - mu~), one matrix entry at a time.
+            p = _OFF_DIAGONAL[k] * prec[:, k][None, :]
+            total = total + p * (covs6[:, k][:, None] + diff[i] * diff[j])
+        logdet, logdet_comp = sym6_logdet(covs6), sym6_logdet(comp_covs6)
+        return 0.5 * (total - 3.0 + logdet_comp[None, :] - logdet[:, None])
+    raise ValueError(f"unknown cost {cost!r}")
+
+
+def random_init(key: jax.Array, valid: jax.Array, m: int) -> jax.Array:
+    """(m,) distinct block-local indices of valid Gaussians in random order.
+
+    The first q entries are a uniform random q-subset of the valid rows for any
+    q <= valid.sum() (the reference's seeded uniform subset).
+    """
+    scores = jnp.where(valid, jax.random.uniform(key, valid.shape), -1.0)
+    return jax.lax.top_k(scores, m)[1]
+
+
+def _assign(cost: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    assignment = jnp.argmin(cost, axis=1)
+    served = jnp.take_along_axis(cost, assignment[:, None], 1)[:, 0]
+    return assignment, served, jnp.sum(weights * served)
+
+
+def _barycentres(means, covs6, weights, assignment, m: int, moment: bool):
+    """Component weights, means and (6-vector) covariances from a hard assignment."""
+    def cluster_sum(values):
+        return jax.ops.segment_sum(values, assignment, num_segments=m)
+
+    mass = cluster_sum(weights)
+    inv_mass = jnp.where(mass > 0, 1.0 / jnp.where(mass > 0, mass, 1.0), 0.0)
+    comp_means = cluster_sum(weights[:, None] * means) * inv_mass[:, None]
+    comp_covs6 = cluster_sum(weights[:, None] * covs6) * inv_mass[:, None]
+    if moment:
+        d = means - comp_means[assignment]
+        spread = jnp.stack([d[:, i] * d[:, j] for i, j in _PAIRS], -1)
+        comp_covs6 = comp_covs6 + cluster_sum(weights[:, None] * spread) * inv_mass[:, None]
+    return mass, comp_means, comp_covs6
+
+
+def _reseed(comp_means, comp_covs6, empty, served, weights, means, covs6):
+    """Move the first empty component onto the worst-served Gaussian of the block.
+
+    One component per round keeps this an argmax (no sort); a second empty component
+    moves in the next round, onto the Gaussian that is then worst served.
+    """
+    first = jnp.argmax(empty)
+    target = (jnp.arange(empty.shape[0]) == first) & empty
+    donor = jnp.argmax(jnp.where(weights > 0, weights * served, -1.0))
+    comp_means = jnp.where(target[:, None], means[donor], comp_means)
+    comp_covs6 = jnp.where(target[:, None], covs6[donor], comp_covs6)
+    return comp_means, comp_covs6, jnp.sum(target)
+
+
+def reduce_block(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
+                 quota: jax.Array, init_index: jax.Array,
+                 config: GMRConfig = GMRConfig()) -> BlockResult:
+    """Reduce one padded block to `quota` components by the CTD majorisation loop.
+
+    Args:
+      means: (s, 3) Gaussian means.
+      covs: (s, 3, 3) covariances (symmetric positive definite on valid rows).
+      weights: (s,) non-negative mixture weights (opacities); ignored where not valid.
+      valid: (s,) bool, False on padding rows.
+      quota: () int, components to produce, 0 <= quota <= valid.sum() and <= m.
+      init_index: (m,) block-local indices of the starting components (see `random_init`);
+        entries past `quota` are ignored. m is the static component capacity.
+      config: loop settings (static).
+
+    Returns:
+      `BlockResult`; components j >= quota are unused (zero weight).
+    """
+    s, m = means.shape[0], init_index.shape[0]
+    chex.assert_shape([means, covs, weights, valid], [(s, 3), (s, 3, 3), (s,), (s,)])
+    covs = to_sym6(covs)
+    covs = jnp.where(valid[:, None], covs, jnp.asarray([1.0, 1, 1, 0, 0, 0], covs.dtype))
+    # Both costs are translation invariant: centre the block so float32 differences stay
+    # small. KL is also scale invariant: rescale to unit variance so determinants of
+    # tiny Gaussians (1e-4 units across) neither underflow nor lose precision.
+    total = jnp.sum(jnp.where(valid, weights, 0.0))
+    w = jnp.where(valid, weights, 0.0) / jnp.where(total > 0, total, 1.0)
+    origin = jnp.sum(w[:, None] * means, 0)
+    if config.cost == "kl":
+        var = jnp.sum(w * (covs[:, 0] + covs[:, 1] + covs[:, 2])) / 3.0
+        unit = jnp.sqrt(jnp.where(var > 0, var, 1.0))
+    else:
+        unit = jnp.asarray(1.0, means.dtype)
+    x = (means - origin) / unit
+    covs = covs / (unit * unit)
+    used = jnp.arange(m) < quota
+    active = quota > 0
+
+    def costs(comp_means, comp_covs):
+        c = cost_matrix(x, covs, comp_means, comp_covs, config.cost)
+        return jnp.where(used[None, :], c, _BIG)
+
+    def body(state):
+        comp_means, comp_covs, prev, it, reseeded, hist, _ = state
+        assignment, served, objective = _assign(costs(comp_means, comp_covs), w)
+        mass, new_means, new_covs = _barycentres(x, covs, w, assignment, m,
+                                                 config.moment_matching)
+        empty = used & (mass <= 0)
+        new_means, new_covs, moved = _reseed(new_means, new_covs, empty, served, w, x, covs)
+        done = jnp.isfinite(prev) & (
+            jnp.abs(prev - objective) <= jnp.maximum(config.atol, config.rtol * prev))
+        hist = hist.at[it].set(objective)
+        return (new_means, new_covs, objective, it + 1, reseeded + moved, hist, done)
+
+    def cond(state):
+        *_, it, _, _, done = state
+        return active & (it < config.max_iters) & ~done
+
+    init = (x[init_index], covs[init_index], jnp.asarray(jnp.inf, x.dtype), jnp.int32(0),
+            jnp.int32(0), jnp.full(config.max_iters, jnp.nan, x.dtype), jnp.asarray(False))
+    comp_means, comp_covs, _, iterations, reseeded, hist, _ = jax.lax.while_loop(
+        cond, body, init)
+    final_cost = costs(comp_means, comp_covs)
+    assignment, _, objective = _assign(final_cost, w)
+    mass = jax.ops.segment_sum(w, assignment, num_segments=m)
+    nearest = jnp.argmin(jnp.where(valid[:, None], final_cost, jnp.inf), axis=0)
+    return BlockResult(
+        means=comp_means * unit + origin,
+        covs=from_sym6(comp_covs) * (unit * unit),
+        weights=jnp.where(used, mass * total, 0.0),
+        assignment=jnp.where(valid & active, assignment, 0),
+        nearest=jnp.where(used, nearest, 0),
+        objective=jnp.where(active, objective * total, 0.0),
+        iterations=iterations,
+        reseeded=reseeded,
+        history=hist * total,
+    )
+
+
+def reduce_blocks(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
+                  quotas: jax.Array, keys: jax.Array, m: int,
+                  config: GMRConfig = GMRConfig(), batch_size: int = 256) -> BlockResult:
+    """`reduce_block` over B blocks: vmapped in batches with `jax.lax.map` (bounded memory).
+
+    Args:
+      means: (B, s, 3); covs: (B, s, 3, 3); weights, valid: (B, s); quotas: (B,) int;
+      keys: (B,) PRNG keys (or (B, 2) raw keys) for the random initialisation.
+      m: static component capacity per block (>= max quota).
+      config: loop settings. batch_size: blocks solved together.
+
+    Returns:
+      `BlockResult` with a leading block axis.
+    """
+    def one(args):
+        mu, cov, w, ok, q, key = args
+        init = random_init(key, ok, m)
+        return reduce_block(mu, cov, w, ok, q, init, config)
+
+    return jax.lax.map(one, (means, covs, weights, valid, quotas, keys),
+                       batch_size=min(batch_size, means.shape[0]))

@@ -1,0 +1,311 @@
+"""The GHAP pipeline: partition -> per-block GMR -> appearance -> a smaller Scene.
+
+`reduce_mixture` is the pure, jit-compatible core on plain arrays (for use inside other
+JAX programs); `reduce` runs it on a `Scene`, stage by stage, with timings and an optional
+progress callback, and returns exactly the requested number of Gaussians.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Callable, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ghap_jax import gmr, partition
+from ghap_jax.scene import (OPACITY_LOGIT_LIMIT, Scene, covariances, opacities,
+                            scale_rotation_from_covariances)
+
+MAX_UNION_OPACITY = 0.99
+
+
+@dataclasses.dataclass(frozen=True)
+class ReduceConfig:
+    """Settings of the whole reduction (hashable; every field is static under jit).
+
+    Attributes:
+      gmr: the per-block loop (cost, covariance update, tolerances).
+      partition: the KD-tree (depth or block size, split axis).
+      colour: "nearest" copies the SH of the original cheapest to each component (the
+        reference); "blend" takes the opacity-weighted mean SH of the cluster's members.
+      opacity: "nearest" copies the donor's opacity (the reference); "union" keeps the
+        cluster's opacity mass, 1 - prod(1 - alpha_i), capped at 0.99.
+      seed: seed of the random initialisation (one key per block is split from it).
+      batch_size: blocks solved together (bounds peak memory).
+      min_variance: absolute eigenvalue floor when turning covariances back into scales
+        (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
+        1e-7 of the largest eigenvalue always applies.
+      min_weight: floor on clustering weights so fully transparent Gaussians still count.
+    """
+
+    gmr: gmr.GMRConfig = gmr.GMRConfig()
+    partition: partition.PartitionConfig = partition.PartitionConfig()
+    colour: Literal["nearest", "blend"] = "nearest"
+    opacity: Literal["nearest", "union"] = "nearest"
+    seed: int = 0
+    batch_size: int = 256
+    min_variance: float = 0.0
+    min_weight: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.colour not in ("nearest", "blend"):
+            raise ValueError(f"colour must be 'nearest' or 'blend', got {self.colour!r}")
+        if self.opacity not in ("nearest", "union"):
+            raise ValueError(f"opacity must be 'nearest' or 'union', got {self.opacity!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+
+    @classmethod
+    def reference(cls, **changes) -> "ReduceConfig":
+        """The released code's recipe: frobenius cost, depth 10, atol 1e-5, floor 1e-6."""
+        base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100),
+                   partition=partition.PartitionConfig(depth=10, axis="cycle"),
+                   min_variance=1e-6)
+        return dataclasses.replace(base, **changes)
+
+
+class ReduceInfo(NamedTuple):
+    """What a reduction did.
+
+    Attributes:
+      input_count, output_count: Gaussians in and out.
+      depth, num_blocks, block_size: the KD-tree used (block_size is the padded s).
+      iterations_mean, iterations_max: rounds per non-empty block.
+      objective: final CTD objective summed over blocks (opacity-weighted).
+      reseeded: empty components re-seeded, over all blocks and rounds.
+      unconverged_blocks: blocks that stopped at the iteration cap.
+      seconds: wall time per stage ("partition", "solve", "assemble", "total"),
+        compilation included on a first call.
+    """
+
+    input_count: int
+    output_count: int
+    depth: int
+    num_blocks: int
+    block_size: int
+    iterations_mean: float
+    iterations_max: int
+    objective: float
+    reseeded: int
+    unconverged_blocks: int
+    seconds: dict
+
+
+def target_count(n: int, ratio: float | None, count: int | None) -> int:
+    """The number of Gaussians to keep; raises ValueError for a request that can't be met."""
+    if (ratio is None) == (count is None):
+        raise ValueError("give exactly one of ratio and count")
+    if ratio is not None:
+        if not 0.0 < ratio < 1.0:
+            raise ValueError(f"ratio must be strictly between 0 and 1, got {ratio}")
+        count = int(np.floor(ratio * n))
+        if count < 1:
+            raise ValueError(f"ratio {ratio} of {n} Gaussians keeps none")
+    if isinstance(count, bool) or int(count) != count:
+        raise ValueError(f"count must be an integer, got {count}")
+    if not 1 <= count <= n:
+        raise ValueError(f"count must be between 1 and the scene's {n} Gaussians, got {count}")
+    return int(count)
+
+
+def block_quotas(n: int, depth: int, count: int) -> np.ndarray:
+    """(B,) components per block, proportional to block size and summing to `count`.
+
+    Block b gets floor(C_{b+1} * count / n) - floor(C_b * count / n) with C the cumulative
+    block sizes, so no block gets more than it holds. (The reference gives block b
+    floor(left / (B - b)) in order, which is about the same for equal blocks.)
+    """
+    cum = partition.leaf_bounds(n, depth).astype(object)  # exact big-integer products
+    cut = np.array([(c * count) // n for c in cum], dtype=np.int64)
+    return np.diff(cut)
+
+
+def _weights(opacity: jax.Array, min_weight: float) -> jax.Array:
+    return jnp.maximum(opacity, min_weight)
+
+
+def _gather_blocks(means, covs, weights, blocks: partition.Blocks):
+    index = blocks.index
+    return means[index], covs[index], jnp.where(blocks.mask, weights[index], 0.0)
+
+
+def reduce_mixture(means: jax.Array, covs: jax.Array, weights: jax.Array, count: int,
+                   config: ReduceConfig = ReduceConfig(),
+                   key: jax.Array | None = None) -> tuple[gmr.BlockResult, partition.Blocks]:
+    """Pure, jit-compatible GHAP on a plain mixture (count and config static).
+
+    Args:
+      means: (n, 3); covs: (n, 3, 3); weights: (n,) non-negative.
+      count: components wanted in total (1 <= count <= n).
+      config: settings; `config.seed` is used when `key` is None.
+      key: optional PRNG key for the initialisation.
+
+    Returns:
+      (per-block `BlockResult` with a leading (B,) axis, the `Blocks` used). Use
+      `flatten_components` to get exactly `count` components.
+    """
+    n = means.shape[0]
+    depth = config.partition.resolve_depth(n)
+    blocks = partition.kd_blocks(means, depth, config.partition.axis)
+    quotas = block_quotas(n, depth, count)
+    key = jax.random.PRNGKey(config.seed) if key is None else key
+    keys = jax.random.split(key, quotas.shape[0])
+    bm, bc, bw = _gather_blocks(means, covs, weights, blocks)
+    result = gmr.reduce_blocks(bm, bc, bw, blocks.mask, jnp.asarray(quotas), keys,
+                               max(int(quotas.max()), 1), config.gmr, config.batch_size)
+    return result, blocks
+
+
+def used_slots(quotas: np.ndarray, m: int) -> np.ndarray:
+    """Static flat indices (into B * m component slots) of the used components."""
+    return np.flatnonzero(np.arange(m)[None, :] < quotas[:, None])
+
+
+def flatten_components(result: gmr.BlockResult, quotas: np.ndarray):
+    """(count, 3) means, (count, 3, 3) covariances, (count,) weights of the used slots."""
+    m = result.means.shape[1]
+    keep = used_slots(quotas, m)
+    return (result.means.reshape(-1, 3)[keep], result.covs.reshape(-1, 3, 3)[keep],
+            result.weights.reshape(-1)[keep])
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _prepare(scene: Scene, config: ReduceConfig):
+    covs = covariances(scene)
+    return covs, _weights(opacities(scene), config.min_weight)
+
+
+@functools.partial(jax.jit, static_argnames=("depth", "axis"))
+def _partition(means, presorted, depth: int, axis: str) -> partition.Blocks:
+    return partition.kd_blocks(means, depth, axis, presorted)
+
+
+@functools.partial(jax.jit, static_argnames=("m", "config"))
+def _solve_batch(means, covs, weights, blocks: partition.Blocks, quotas, keys, m: int,
+                 config: gmr.GMRConfig) -> gmr.BlockResult:
+    bm, bc, bw = _gather_blocks(means, covs, weights, blocks)
+
+    def one(mu, cov, w, ok, q, key):
+        return gmr.reduce_block(mu, cov, w, ok, q, gmr.random_init(key, ok, m), config)
+
+    return jax.vmap(one)(bm, bc, bw, blocks.mask, quotas, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _assemble(scene: Scene, blocks: partition.Blocks, result: gmr.BlockResult,
+              keep: jax.Array, config: ReduceConfig) -> Scene:
+    num_blocks, m = result.means.shape[:2]
+    comp_means = result.means.reshape(-1, 3)[keep]
+    comp_covs = result.covs.reshape(-1, 3, 3)[keep]
+    log_scales, quats = scale_rotation_from_covariances(comp_covs,
+                                                        min_variance=config.min_variance)
+    donor = jnp.take_along_axis(blocks.index, result.nearest, axis=1).reshape(-1)[keep]
+    reduced = jax.tree_util.tree_map(lambda leaf: leaf[donor], scene)
+    reduced = reduced.replace(means=comp_means, log_scales=log_scales, quats=quats)
+    if config.colour == "nearest" and config.opacity == "nearest":
+        return reduced
+    # Cluster of every original Gaussian, as a slot index into B * m (padding dropped).
+    slot = (jnp.arange(num_blocks)[:, None] * m + result.assignment)
+    members = jnp.where(blocks.mask, slot, num_blocks * m).reshape(-1)
+    originals = blocks.index.reshape(-1)
+    alpha = opacities(scene)[originals]
+
+    def cluster_sum(values):
+        sums = jax.ops.segment_sum(values, members, num_segments=num_blocks * m + 1)
+        return sums[:-1][keep]
+
+    if config.colour == "blend":
+        wsum = jnp.maximum(cluster_sum(alpha), 1e-12)
+        sh_dc = cluster_sum(alpha[:, None] * scene.sh_dc[originals]) / wsum[:, None]
+        sh_rest = cluster_sum(alpha[:, None, None] * scene.sh_rest[originals])
+        reduced = reduced.replace(sh_dc=sh_dc, sh_rest=sh_rest / wsum[:, None, None])
+    if config.opacity == "union":
+        log_clear = cluster_sum(jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY)))
+        union = jnp.clip(-jnp.expm1(log_clear), 1e-12, MAX_UNION_OPACITY)
+        logit = jnp.clip(jnp.log(union) - jnp.log1p(-union), -OPACITY_LOGIT_LIMIT,
+                         OPACITY_LOGIT_LIMIT)
+        reduced = reduced.replace(opacity_logits=logit)
+    return reduced
+
+
+def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None,
+           config: ReduceConfig = ReduceConfig(),
+           progress: Callable[[int, int], None] | None = None) -> tuple[Scene, ReduceInfo]:
+    """Reduce a scene to `count` (or floor(ratio * n)) Gaussians with GHAP.
+
+    Each stage is jit-compiled once per (n, count, config) and reused. Blocks are solved
+    `config.batch_size` at a time, so peak memory stays bounded for millions of Gaussians.
+
+    Args:
+      scene: the input scene.
+      ratio: fraction of Gaussians to keep, in (0, 1); or
+      count: exact number to keep, in [1, n].
+      config: settings.
+      progress: optional callback(blocks_done, blocks_total) called after each batch.
+
+    Returns:
+      (the reduced scene with exactly `count` Gaussians, `ReduceInfo`). The extras of each
+      reduced Gaussian are copied from its donor (the original nearest to it).
+
+    Raises:
+      ValueError: for a ratio or count that cannot be met.
+    """
+    n = scene.count
+    count = target_count(n, ratio, count)
+    seconds: dict = {}
+    t0 = time.perf_counter()
+    covs, weights = _prepare(scene, config)
+    depth = config.partition.resolve_depth(n)
+    means = jnp.asarray(scene.means)
+    # XLA's CPU sort is slow; NumPy's argsort is the same order for distinct keys.
+    presorted = (partition.axis_orders(np.asarray(scene.means))
+                 if jax.default_backend() == "cpu" else None)
+    blocks = jax.block_until_ready(_partition(means, presorted, depth, config.partition.axis))
+    seconds["partition"] = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    quotas = block_quotas(n, depth, count)
+    num_blocks = quotas.shape[0]
+    m = max(int(quotas.max()), 1)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), num_blocks)
+    batch = min(config.batch_size, num_blocks)
+    pad = (-num_blocks) % batch
+    padded = lambda a: jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])  # noqa: E731
+    all_blocks = partition.Blocks(padded(blocks.index), padded(blocks.mask))
+    all_quotas, all_keys = padded(jnp.asarray(quotas, jnp.int32)), padded(keys)
+    parts = []
+    for start in range(0, num_blocks + pad, batch):
+        sl = slice(start, start + batch)
+        part = _solve_batch(means, covs, weights,
+                            partition.Blocks(all_blocks.index[sl], all_blocks.mask[sl]),
+                            all_quotas[sl], all_keys[sl], m, config.gmr)
+        parts.append(part)
+        if progress is not None:
+            jax.block_until_ready(part.objective)
+            progress(min(start + batch, num_blocks), num_blocks)
+    result = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:num_blocks], *parts)
+    jax.block_until_ready(result)
+    seconds["solve"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    keep = jnp.asarray(used_slots(quotas, m), jnp.int32)
+    reduced = jax.block_until_ready(_assemble(scene, blocks, result, keep, config))
+    seconds["assemble"] = time.perf_counter() - t2
+    seconds["total"] = time.perf_counter() - t0
+
+    nonempty = quotas > 0
+    iters = np.asarray(result.iterations)[nonempty]
+    info = ReduceInfo(
+        input_count=n, output_count=int(reduced.means.shape[0]), depth=depth,
+        num_blocks=num_blocks, block_size=int(blocks.index.shape[1]),
+        iterations_mean=float(iters.mean()) if iters.size else 0.0,
+        iterations_max=int(iters.max()) if iters.size else 0,
+        objective=float(np.sum(np.asarray(result.objective, np.float64))),
+        reseeded=int(np.sum(result.reseeded)),
+        unconverged_blocks=int(np.sum(iters >= config.gmr.max_iters)),
+        seconds=seconds)
+    return reduced, info
