@@ -272,6 +272,9 @@ def reduce_block(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: j
         assignment, served, objective = _assign(costs(comp_means, comp_covs), w)
         mass, new_means, new_covs = _barycentres(x, covs, w, assignment, m,
                                                  config.moment_matching)
+        # An empty component keeps its place until it is re-seeded.
+        new_means = jnp.where(mass[:, None] > 0, new_means, comp_means)
+        new_covs = jnp.where(mass[:, None] > 0, new_covs, comp_covs)
         empty = used & (mass <= 0)
         new_means, new_covs, moved = _reseed(new_means, new_covs, empty, served, w, x, covs)
         done = jnp.isfinite(prev) & (

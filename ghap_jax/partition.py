@@ -92,10 +92,17 @@ def axis_orders(means: np.ndarray) -> np.ndarray:
     """(3, n) int32 per-axis argsorts of (n, 3) host means, computed with NumPy.
 
     XLA's CPU sort is several times slower than NumPy's, so host callers pass this to
-    `kd_leaf_order(presorted=...)`. Ties are broken arbitrarily but deterministically.
+    `kd_leaf_order(presorted=...)`. The order is the stable one (ties by index), the same
+    as the jnp path's: each coordinate's float bits are mapped to an order-preserving
+    unsigned integer and packed with the index into one unique 64-bit key.
     """
-    means = np.asarray(means)
-    return np.stack([np.argsort(means[:, a]) for a in range(3)]).astype(np.int32)
+    means = np.asarray(means, np.float32) + np.float32(0.0)  # -0.0 -> +0.0
+    bits = means.view(np.uint32)
+    ordered = np.where(bits >> 31 == 1, ~bits, bits | np.uint32(0x80000000))
+    index = np.arange(means.shape[0], dtype=np.uint64)
+    keys = (ordered.astype(np.uint64) << np.uint64(32)) | index[:, None]
+    return np.stack([np.sort(keys[:, a]) & np.uint64(0xFFFFFFFF)
+                     for a in range(3)]).astype(np.int32)
 
 
 def kd_leaf_order(means: jax.Array, depth: int, axis: str = "cycle",
@@ -121,7 +128,8 @@ def kd_leaf_order(means: jax.Array, depth: int, axis: str = "cycle",
                                     side="right", method="scan_unrolled").astype(jnp.int32)
                    if depth > 0 else jnp.zeros(n, jnp.int32))
     if presorted is None:
-        orders = [jnp.argsort(means[:, a], stable=True).astype(jnp.int32) for a in range(3)]
+        keys = jnp.where(means == 0, 0.0, means)  # -0.0 ties +0.0, as in `axis_orders`
+        orders = [jnp.argsort(keys[:, a], stable=True).astype(jnp.int32) for a in range(3)]
     else:
         chex.assert_shape(presorted, (3, n))
         orders = [jnp.asarray(presorted[a], jnp.int32) for a in range(3)]

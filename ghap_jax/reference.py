@@ -1,0 +1,95 @@
+"""A plain NumPy restatement of the per-block CTD loop, for tests and benchmarks.
+
+Written the way the released reference code is structured (one block at a time, explicit
+matrices, float64) and sharing no code with `ghap_jax.gmr`, so that agreement between the
+two means something. It is slow on purpose-free grounds: do not use it for real work.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def pair_cost(mu_i: np.ndarray, cov_i: np.ndarray, mu_j: np.ndarray, cov_j: np.ndarray,
+              cost: str) -> float:
+    """c(phi_i, phi_j) for one pair, from the textbook formulas."""
+    if cost == "frobenius":
+        return float(np.sum((mu_i - mu_j) ** 2) + np.sum((cov_i - cov_j) ** 2))
+    if cost == "kl":
+        prec = np.linalg.inv(cov_j)
+        d = mu_j - mu_i
+        _, logdet_j = np.linalg.slogdet(cov_j)
+        _, logdet_i = np.linalg.slogdet(cov_i)
+        return float(0.5 * (np.trace(prec @ cov_i) + d @ prec @ d - 3.0 + logdet_j - logdet_i))
+    raise ValueError(cost)
+
+
+def cost_matrix(means, covs, comp_means, comp_covs, cost: str) -> np.ndarray:
+    """(s, m) matrix of `pair_cost`, by double loop."""
+    out = np.empty((len(means), len(comp_means)))
+    for i in range(len(means)):
+        for j in range(len(comp_means)):
+            out[i, j] = pair_cost(means[i], covs[i], comp_means[j], comp_covs[j], cost)
+    return out
+
+
+def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,
+                 init_index: np.ndarray, *, cost: str = "frobenius", moment: bool = False,
+                 max_iters: int = 100, rtol: float = 1e-4, atol: float = 0.0) -> dict:
+    """Reduce one block (no padding) to len(init_index) components.
+
+    Same stopping rule and empty-cluster rule as documented for ghap_jax: after each
+    assignment the objective L is compared with the previous one; the update is applied,
+    then the loop stops if |L_prev - L| <= max(atol, rtol * L_prev). An empty component
+    is moved onto the Gaussian with the largest w_i * c_i (the first empty one per round).
+
+    Returns:
+      dict with means (m, 3), covs (m, 3, 3), weights (m,), assignment (s,),
+      objective (float, input weight units), history (list), iterations (int),
+      reseeded (int, rounds that moved an empty component).
+    """
+    means = np.asarray(means, np.float64)
+    covs = np.asarray(covs, np.float64)
+    total = float(np.sum(weights))
+    w = np.asarray(weights, np.float64) / total
+    comp_means = means[init_index].copy()
+    comp_covs = covs[init_index].copy()
+    m = len(init_index)
+    prev = np.inf
+    history = []
+    iterations = reseeded = 0
+    for _ in range(max_iters):
+        c = cost_matrix(means, covs, comp_means, comp_covs, cost)
+        assignment = np.argmin(c, axis=1)
+        served = c[np.arange(len(means)), assignment]
+        objective = float(np.sum(w * served))
+        history.append(objective * total)
+        iterations += 1
+        empty = []
+        for j in range(m):
+            members = assignment == j
+            mass = w[members].sum()
+            if mass <= 0:
+                empty.append(j)
+                continue
+            share = w[members] / mass
+            comp_means[j] = share @ means[members]
+            comp_covs[j] = np.einsum("s,sij->ij", share, covs[members])
+            if moment:
+                d = means[members] - comp_means[j]
+                comp_covs[j] += np.einsum("s,si,sj->ij", share, d, d)
+        if empty:
+            reseeded += 1
+            donor = int(np.argmax(w * served))
+            comp_means[empty[0]] = means[donor]
+            comp_covs[empty[0]] = covs[donor]
+        done = np.isfinite(prev) and abs(prev - objective) <= max(atol, rtol * prev)
+        prev = objective
+        if done:
+            break
+    c = cost_matrix(means, covs, comp_means, comp_covs, cost)
+    assignment = np.argmin(c, axis=1)
+    objective = float(np.sum(w * c[np.arange(len(means)), assignment])) * total
+    mass = np.array([w[assignment == j].sum() * total for j in range(m)])
+    return dict(means=comp_means, covs=comp_covs, weights=mass, assignment=assignment,
+                objective=objective, history=history, iterations=iterations, reseeded=reseeded)

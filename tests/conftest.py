@@ -1,0 +1,41 @@
+"""Shared fixtures: real scenes from ../shared/data (never copied into the repo)."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import pytest
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+BIKER = DATA / "3dgs_playcanvas_biker" / "biker_decoded_inria_sh0.ply"
+DONUT = DATA / "3dgs_v3dg_donut" / "fused.ply"
+SH3 = DATA / "3dgs_small_sh3_9k" / "point_cloud.ply"
+INRIA_PLYS = [BIKER, DONUT, SH3]
+
+
+def pytest_sessionstart(session):
+    missing = [str(p) for p in INRIA_PLYS if not p.is_file()]
+    if missing:
+        raise pytest.UsageError(f"test data not found (expected ../shared/data): {missing}")
+
+
+@functools.lru_cache(maxsize=None)
+def load(path: Path):
+    from ghap_jax.io import read_scene
+    return read_scene(path)
+
+
+@pytest.fixture(scope="session")
+def biker():
+    return load(BIKER)
+
+
+@pytest.fixture(scope="session")
+def donut():
+    return load(DONUT)
+
+
+@pytest.fixture(scope="session")
+def sh3():
+    return load(SH3)

@@ -1,0 +1,168 @@
+"""Per-block CTD reduction on real blocks, against a plain NumPy restatement."""
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ghap_jax import gmr, partition, reference
+from ghap_jax.scene import covariances, opacities
+
+
+@functools.lru_cache(maxsize=None)
+def _real_blocks(depth=10):
+    from conftest import BIKER, load
+    scene = load(BIKER)
+    blocks = jax.jit(partition.kd_blocks, static_argnums=1)(jnp.asarray(scene.means), depth)
+    covs = np.asarray(covariances(scene))
+    w = np.asarray(opacities(scene))
+    return scene, np.asarray(blocks.index), np.asarray(blocks.mask), covs, w
+
+
+def real_block(b):
+    """Means, covariances, weights of block b of the biker scene (valid rows only)."""
+    scene, index, mask, covs, w = _real_blocks()
+    rows = index[b][mask[b]]
+    return np.asarray(scene.means)[rows], covs[rows], w[rows]
+
+
+@pytest.mark.parametrize("cost", ["frobenius", "kl"])
+def test_cost_matrix_matches_textbook_formulas(cost):
+    means, covs, _ = real_block(3)
+    comp = np.array([0, 5, 17, 40])
+    ours = np.asarray(gmr.cost_matrix(jnp.asarray(means), gmr.to_sym6(jnp.asarray(covs)),
+                                      jnp.asarray(means[comp]),
+                                      gmr.to_sym6(jnp.asarray(covs[comp])), cost))
+    # Centre as the block solver does (both costs are translation invariant).
+    centred = means.astype(np.float64) - means.mean(0)
+    ref = reference.cost_matrix(centred, covs.astype(np.float64), centred[comp],
+                                covs[comp].astype(np.float64), cost)
+    scale = np.abs(ref).max()
+    np.testing.assert_allclose(ours, ref, atol=2e-3 * scale if cost == "kl" else 1e-5 * scale)
+    np.testing.assert_allclose(ours[comp, np.arange(4)], 0.0, atol=1e-3 * scale)
+
+
+def _solve(means, covs, w, quota, config, seed=0, m=None):
+    m = m or quota
+    valid = jnp.ones(len(means), bool)
+    init = gmr.random_init(jax.random.PRNGKey(seed), valid, m)
+    out = jax.jit(gmr.reduce_block, static_argnames="config")(
+        jnp.asarray(means), jnp.asarray(covs), jnp.asarray(w), valid, quota, init, config)
+    return out, np.asarray(init)
+
+
+@pytest.mark.parametrize("cost", ["frobenius", "kl"])
+@pytest.mark.parametrize("block", [0, 511, 1023])
+def test_objective_never_increases(cost, block):
+    means, covs, w = real_block(block)
+    config = gmr.GMRConfig(cost=cost, rtol=0.0, max_iters=30)
+    out, _ = _solve(means, covs, w, 15, config)
+    hist = np.asarray(out.history)
+    hist = hist[np.isfinite(hist)]
+    assert len(hist) >= 2
+    assert np.all(np.diff(hist) <= 1e-5 * np.abs(hist[:-1]))
+    assert float(out.objective) <= hist[-1] * (1 + 1e-5)
+
+
+def test_kl_moment_matching_preserves_moments():
+    means, covs, w = real_block(200)
+    out, _ = _solve(means, covs, w, 15, gmr.GMRConfig(cost="kl", max_iters=1))
+    # After the last update, recompute the assignment that produced these components
+    # is not possible; instead moment-match a fixed assignment and check the moments.
+    assignment = np.asarray(out.assignment)
+    mass, mu, cov6 = gmr._barycentres(jnp.asarray(means, jnp.float32), gmr.to_sym6(jnp.asarray(covs)),
+                                      jnp.asarray(w), jnp.asarray(assignment), 15, True)
+    mu, cov = np.asarray(mu, np.float64), np.asarray(gmr.from_sym6(cov6), np.float64)
+    for j in np.unique(assignment):
+        members = assignment == j
+        wj = w[members].astype(np.float64)
+        np.testing.assert_allclose(float(mass[j]), wj.sum(), rtol=1e-5)
+        mean = wj @ means[members] / wj.sum()
+        np.testing.assert_allclose(mu[j], mean, atol=1e-6)
+        second = (np.einsum("s,sij->ij", wj, covs[members]) +
+                  np.einsum("s,si,sj->ij", wj, means[members], means[members])) / wj.sum()
+        np.testing.assert_allclose(cov[j] + np.outer(mu[j], mu[j]), second,
+                                   atol=1e-5 * np.abs(second).max())
+
+
+@pytest.mark.parametrize("cost,moment", [("frobenius", False), ("kl", True)])
+def test_agrees_with_numpy_reference_loop(cost, moment):
+    means, covs, w = real_block(700)
+    config = gmr.GMRConfig(cost=cost, rtol=1e-4, max_iters=50)
+    out, init = _solve(means, covs, w, 15, config, seed=3)
+    ref = reference.reduce_block(means, covs, w, init, cost=cost, moment=moment,
+                                 max_iters=50, rtol=1e-4)
+    assert int(out.iterations) == ref["iterations"]
+    np.testing.assert_array_equal(np.asarray(out.assignment), ref["assignment"])
+    np.testing.assert_allclose(np.asarray(out.means), ref["means"], atol=1e-5)
+    scale = np.abs(ref["covs"]).max()
+    np.testing.assert_allclose(np.asarray(out.covs), ref["covs"], atol=1e-4 * scale)
+    np.testing.assert_allclose(np.asarray(out.weights), ref["weights"], rtol=1e-4)
+    np.testing.assert_allclose(float(out.objective), ref["objective"], rtol=1e-3)
+
+
+def test_empty_clusters_are_reseeded():
+    # Ten copies of each of 3 Gaussians plus 20 distinct ones; starting every component
+    # on copies of the same Gaussian leaves all but one empty.
+    means, covs, w = real_block(10)
+    means = np.concatenate([np.repeat(means[:3], 10, 0), means[3:23]])
+    covs = np.concatenate([np.repeat(covs[:3], 10, 0), covs[3:23]])
+    w = np.ones(len(means), np.float32)
+    valid = jnp.ones(len(means), bool)
+    init = jnp.arange(8)  # copies of Gaussian 0 only
+    out = gmr.reduce_block(jnp.asarray(means), jnp.asarray(covs), jnp.asarray(w), valid, 8,
+                           init, gmr.GMRConfig())
+    weights = np.asarray(out.weights)
+    ref = reference.reduce_block(means, covs, w, np.arange(8))
+    assert int(out.reseeded) == ref["reseeded"] >= 3
+    np.testing.assert_array_equal(np.asarray(out.assignment), ref["assignment"])
+    assert np.all(weights > 0), "every requested component ends up used"
+    np.testing.assert_allclose(weights.sum(), len(means), rtol=1e-5)
+
+
+def test_padding_and_unused_slots():
+    means, covs, w = real_block(20)
+    s = len(means)
+    pad = 10
+    pm = np.concatenate([means, np.zeros((pad, 3), np.float32)])
+    pc = np.concatenate([covs, np.repeat(np.eye(3, dtype=np.float32)[None], pad, 0)])
+    pw = np.concatenate([w, np.full(pad, 5.0, np.float32)])  # ignored: not valid
+    valid = jnp.asarray(np.arange(s + pad) < s)
+    init = gmr.random_init(jax.random.PRNGKey(0), valid, 12)
+    assert np.all(np.asarray(init) < s) and len(set(np.asarray(init).tolist())) == 12
+    out = gmr.reduce_block(jnp.asarray(pm), jnp.asarray(pc), jnp.asarray(pw), valid, 9, init,
+                           gmr.GMRConfig())
+    weights = np.asarray(out.weights)
+    assert np.all(weights[9:] == 0) and np.all(weights[:9] > 0)
+    np.testing.assert_allclose(weights.sum(), w.sum(), rtol=1e-5)
+    assert np.all(np.asarray(out.nearest)[:9] < s)
+    empty = gmr.reduce_block(jnp.asarray(pm), jnp.asarray(pc), jnp.asarray(pw), valid, 0, init,
+                             gmr.GMRConfig())
+    assert float(empty.objective) == 0.0 and np.all(np.asarray(empty.weights) == 0)
+
+
+def test_reduce_blocks_batches_and_does_not_retrace():
+    scene, index, mask, covs, w = _real_blocks()
+    means = np.asarray(scene.means)
+    sel = slice(0, 40)
+    args = (jnp.asarray(means[index[sel]]), jnp.asarray(covs[index[sel]]),
+            jnp.asarray(np.where(mask[sel], w[index[sel]], 0)), jnp.asarray(mask[sel]),
+            jnp.full(40, 15), jax.random.split(jax.random.PRNGKey(0), 40))
+    fn = jax.jit(chex.assert_max_traces(
+        lambda *a: gmr.reduce_blocks(*a, m=15, batch_size=16), n=1))
+    first = fn(*args)
+    second = fn(*args)
+    np.testing.assert_array_equal(np.asarray(first.means), np.asarray(second.means))
+    one = jax.jit(gmr.reduce_block)(args[0][5], args[1][5], args[2][5], args[3][5], 15,
+                                    gmr.random_init(args[5][5], args[3][5], 15))
+    np.testing.assert_allclose(np.asarray(first.means[5]), np.asarray(one.means), atol=1e-6)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="cost"):
+        gmr.GMRConfig(cost="wasserstein")
+    with pytest.raises(ValueError, match="max_iters"):
+        gmr.GMRConfig(max_iters=0)

@@ -1,0 +1,106 @@
+"""Balanced KD-tree blocks: coverage, balance, median splits, jit, no retrace."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ghap_jax import partition as P
+
+
+def _check_blocks(blocks, n, depth):
+    index, mask = np.asarray(blocks.index), np.asarray(blocks.mask)
+    num_blocks, s = index.shape
+    assert num_blocks == 2**depth and s == -(-n // 2**depth)
+    # Every point in exactly one block; masks mark a prefix of each row.
+    assert np.array_equal(np.sort(index[mask]), np.arange(n))
+    sizes = mask.sum(1)
+    assert sizes.max() - sizes.min() <= 1 and sizes.sum() == n
+    assert np.all(mask == (np.arange(s)[None] < sizes[:, None]))
+    assert np.all(index[~mask] == 0)
+    return index, mask
+
+
+def _median_split_holds(points, index, mask, depth, axis_of_level):
+    """Brute-force check of every level: left child <= right child along the split axis."""
+    for level in range(depth):
+        span = 2 ** (depth - level)
+        for node in range(2**level):
+            rows = slice(node * span, (node + 1) * span)
+            half = node * span + span // 2
+            left = index[node * span:half][mask[node * span:half]]
+            right = index[half:(node + 1) * span][mask[half:(node + 1) * span]]
+            if len(left) == 0 or len(right) == 0:
+                continue
+            axis = axis_of_level(level, points[index[rows][mask[rows]]])
+            assert points[left, axis].max() <= points[right, axis].min()
+
+
+def _variant_blocks(variant, points, depth, axis):
+    fn = variant(lambda x: P.kd_blocks(x, depth, axis))
+    return fn(jnp.asarray(points))
+
+
+class TestKD(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_cover_balance_and_median_cycle(self):
+        for n, depth in [(1001, 5), (7, 4), (1, 2)]:
+            points = np.random.default_rng(n).normal(size=(n, 3)).astype(np.float32)
+            blocks = _variant_blocks(self.variant, points, depth, "cycle")
+            index, mask = _check_blocks(blocks, n, depth)
+            _median_split_holds(points, index, mask, depth, lambda level, _: level % 3)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_widest_axis(self):
+        rng = np.random.default_rng(1)
+        points = (rng.normal(size=(999, 3)) * [1.0, 10.0, 0.1]).astype(np.float32)
+        blocks = _variant_blocks(self.variant, points, 4, "widest")
+        index, mask = _check_blocks(blocks, 999, 4)
+
+        def widest(level, pts):
+            return int(np.argmax(pts.max(0) - pts.min(0)))
+
+        _median_split_holds(points, index, mask, 4, widest)
+        # The root splits on y (the widest axis), not x as cycling would.
+        left = index[:8][mask[:8]]
+        assert points[left, 1].max() <= np.median(points[:, 1]) + 1e-6
+
+
+def test_real_scene_blocks(biker):
+    blocks = jax.jit(P.partition, static_argnums=1)(jnp.asarray(biker.means),
+                                                    P.PartitionConfig(depth=10))
+    index, mask = _check_blocks(blocks, biker.count, 10)
+    assert index.shape == (1024, 150)
+
+
+def test_presorted_matches_jnp_sort_with_ties(biker):
+    # The decoded biker is quantised: many coordinates tie, so stability matters.
+    means = np.asarray(biker.means)
+    assert len(np.unique(means[:, 0])) < len(means)
+    pre = P.axis_orders(means)
+    for a in range(3):
+        np.testing.assert_array_equal(pre[a], np.argsort(means[:, a], kind="stable"))
+    kd = jax.jit(P.kd_blocks, static_argnums=(1, 2))
+    with_pre = kd(jnp.asarray(means), 8, "cycle", pre)
+    without = kd(jnp.asarray(means), 8, "cycle")
+    np.testing.assert_array_equal(np.asarray(with_pre.index), np.asarray(without.index))
+
+
+def test_identical_means_still_balanced():
+    points = np.ones((100, 3), np.float32)
+    _check_blocks(jax.jit(P.kd_blocks, static_argnums=1)(jnp.asarray(points), 3), 100, 3)
+
+
+@pytest.mark.parametrize("n,block_size,expected", [(152_746, 256, 10), (1000, 1000, 0),
+                                                   (1001, 1000, 1), (1, 256, 0)])
+def test_default_depth_from_block_size(n, block_size, expected):
+    depth = P.PartitionConfig(block_size=block_size).resolve_depth(n)
+    assert depth == expected and P.block_size_for(n, depth) <= block_size
+
+
+def test_no_retrace_for_same_shapes():
+    fn = jax.jit(chex.assert_max_traces(lambda x: P.kd_blocks(x, 4), n=1))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        fn(jnp.asarray(rng.normal(size=(500, 3)), jnp.float32))
