@@ -1,5 +1,10 @@
 """ghap_jax: compact trained 3D Gaussian Splatting scenes with GHAP, in JAX."""
 
+from ghap_jax import gmr, partition
+from ghap_jax.gmr import GMRConfig
+from ghap_jax.io import SceneFormatError, read_ply, read_scene, read_splat, write_ply, write_scene
+from ghap_jax.partition import PartitionConfig
+from ghap_jax.reduce import ReduceConfig, ReduceInfo, reduce, reduce_mixture
 from ghap_jax.scene import (
     Scene,
     covariances,
@@ -12,12 +17,26 @@ from ghap_jax.scene import (
 )
 
 __all__ = [
+    "GMRConfig",
+    "PartitionConfig",
+    "ReduceConfig",
+    "ReduceInfo",
     "Scene",
+    "SceneFormatError",
     "covariances",
     "covariances_from",
+    "gmr",
     "opacities",
+    "partition",
     "quat_to_rotmat",
+    "read_ply",
+    "read_scene",
+    "read_splat",
+    "reduce",
+    "reduce_mixture",
     "rotmat_to_quat",
     "scale_rotation_from_covariances",
     "take",
+    "write_ply",
+    "write_scene",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,9 @@ BIKER = DATA / "3dgs_playcanvas_biker" / "biker_decoded_inria_sh0.ply"
 DONUT = DATA / "3dgs_v3dg_donut" / "fused.ply"
 SH3 = DATA / "3dgs_small_sh3_9k" / "point_cloud.ply"
 INRIA_PLYS = [BIKER, DONUT, SH3]
+
+# In-process CLI tests must not write a compilation cache into the user's home.
+os.environ.setdefault("GHAP_JAX_CACHE", "off")
 
 
 def pytest_sessionstart(session):

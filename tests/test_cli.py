@@ -1,0 +1,120 @@
+"""The ghap-jax command line: outputs, JSON, exit codes, and no partial files."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import plyfile
+import pytest
+
+from conftest import DONUT, SH3
+from ghap_jax import cli
+from ghap_jax.io import read_scene
+
+
+def run(*argv):
+    return cli.main([str(a) for a in argv])
+
+
+def test_info_json(capsys):
+    assert run("info", SH3, "--json") == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["count"] == 9080 and info["sh_degree"] == 3 and "nx" in info["extras"]
+
+
+def test_reduce_json_and_output(tmp_path, capsys):
+    out = tmp_path / "small.ply"
+    assert run("reduce", DONUT, out, "--ratio", 0.1, "--json", "--cost", "kl",
+               "--appearance", "blend", "--seed", 3) == 0
+    report = json.loads(capsys.readouterr().out)
+    for key in ("input_count", "output_count", "seconds", "iterations_mean", "objective",
+                "reseeded"):
+        assert key in report
+    assert report["input_count"] == 45_624 and report["output_count"] == 4_562
+    assert read_scene(out).count == 4_562
+    assert [p.name for p in tmp_path.iterdir()] == ["small.ply"]
+
+
+def test_reduce_human_output(tmp_path, capsys):
+    assert run("reduce", SH3, tmp_path / "o.ply", "--count", 500, "--block-size", 64) == 0
+    assert "9,080 -> 500 Gaussians" in capsys.readouterr().out
+
+
+def _nan_ply(path):
+    data = plyfile.PlyData.read(str(DONUT))["vertex"].data[:200].copy()
+    data["x"][3] = np.nan
+    plyfile.PlyData([plyfile.PlyElement.describe(data, "vertex")]).write(str(path))
+
+
+def _truncated_ply(path):
+    raw = DONUT.read_bytes()
+    path.write_bytes(raw[: len(raw) // 3])
+
+
+@pytest.mark.parametrize("make_input,extra,code,message", [
+    (None, ["--ratio", "0.1"], 1, "no such file"),
+    (_truncated_ply, ["--ratio", "0.1"], 1, "unreadable PLY"),
+    (_nan_ply, ["--ratio", "0.1"], 1, "NaN or infinite means"),
+    ("donut", ["--ratio", "0"], 2, "ratio must be strictly between 0 and 1"),
+    ("donut", ["--ratio", "1"], 2, "ratio must be strictly between 0 and 1"),
+    ("donut", ["--ratio", "-3"], 2, "ratio must be strictly between 0 and 1"),
+    ("donut", ["--count", "45625"], 2, "count must be between 1 and"),
+    ("donut", [], 2, "one of the arguments --ratio --count is required"),
+    ("donut", ["--ratio", "0.1", "--count", "5"], 2, "not allowed with"),
+    ("donut", ["--ratio", "0.1", "--cost", "l2"], 2, "invalid choice"),
+])
+def test_bad_inputs_exit_codes_and_no_output(tmp_path, capsys, make_input, extra, code, message):
+    if make_input == "donut":
+        src = DONUT
+    else:
+        src = tmp_path / "in.ply"
+        if make_input is not None:
+            make_input(src)
+    out = tmp_path / "out.ply"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert run("reduce", src, out, *extra) == code
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_never_overwrites_input_or_existing_output(tmp_path, capsys):
+    src = tmp_path / "scene.ply"
+    src.write_bytes(SH3.read_bytes())
+    assert run("reduce", src, src, "--ratio", 0.5, "--force") == 2
+    assert "refusing to overwrite the input" in capsys.readouterr().err
+    assert src.read_bytes() == SH3.read_bytes()
+    existing = tmp_path / "keep.ply"
+    existing.write_bytes(b"precious")
+    assert run("reduce", src, existing, "--ratio", 0.5) == 2
+    assert existing.read_bytes() == b"precious"
+    assert run("reduce", src, existing, "--ratio", 0.5, "--force") == 0
+    assert read_scene(existing).count == 4540
+
+
+def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("ghap_jax.reduce.reduce", interrupted)
+    out = tmp_path / "out.ply"
+    assert run("reduce", SH3, out, "--ratio", 0.5) == 130
+    assert not out.exists()
+
+
+def test_console_script_runs_as_a_process(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ghap_jax.cli", "reduce", str(SH3),
+                           str(tmp_path / "o.ply"), "--ratio", "0.05", "--json"],
+                          capture_output=True, text=True, timeout=300,
+                          env={"GHAP_JAX_CACHE": str(tmp_path / "cache"), "PATH": "/usr/bin"})
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["output_count"] == 454
+
+
+def test_demo_small(tmp_path, capsys):
+    assert run("demo", "--out", tmp_path, "--count", 20_000) == 0
+    text = capsys.readouterr().out
+    assert "reduced to 2,000 Gaussians" in text
+    assert read_scene(tmp_path / "reduced.ply").count == 2_000
+    assert read_scene(tmp_path / "full.ply").count == 20_000

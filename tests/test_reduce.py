@@ -1,0 +1,157 @@
+"""The reduction pipeline on real scenes: exact counts, determinism, appearance rules."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import DONUT, SH3, load
+from ghap_jax import gmr, reduce as R
+from ghap_jax.partition import PartitionConfig
+from ghap_jax.scene import Scene, covariances, opacities
+
+
+@pytest.mark.parametrize("path", [DONUT, SH3], ids=["donut", "sh3"])
+@pytest.mark.parametrize("amount", [{"ratio": 0.1}, {"ratio": 0.013}, {"ratio": 0.5},
+                                    {"count": 1}, {"count": 4321}])
+def test_exact_output_count(path, amount):
+    scene = load(path)
+    out, info = R.reduce(scene, **amount)
+    want = amount.get("count") or int(np.floor(amount["ratio"] * scene.count))
+    assert out.count == info.output_count == want
+    assert out.sh_rest.shape == (want,) + scene.sh_rest.shape[1:]
+    assert sorted(out.extras) == sorted(scene.extras)
+    for leaf in jax.tree_util.tree_leaves(out):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+@pytest.mark.parametrize("n,depth,count", [(1000, 3, 100), (1001, 5, 77), (45_624, 10, 4562),
+                                           (7, 4, 7), (7, 4, 3)])
+def test_block_quotas_add_up_and_fit(n, depth, count):
+    quotas = R.block_quotas(n, depth, count)
+    sizes = np.diff((np.arange(2**depth + 1) * n) // 2**depth)
+    assert quotas.sum() == count and np.all(quotas <= sizes) and np.all(quotas >= 0)
+    assert quotas.max() - quotas.min() <= max(1, int(np.ceil(count / 2**depth)))
+
+
+@pytest.mark.parametrize("bad", [{"ratio": 0.0}, {"ratio": 1.0}, {"ratio": -0.1},
+                                 {"count": 0}, {"count": 10**9}, {}, {"ratio": 0.1, "count": 5}])
+def test_impossible_requests(donut, bad):
+    with pytest.raises(ValueError):
+        R.reduce(donut, **bad)
+
+
+def test_same_seed_same_output_other_seed_differs(donut):
+    a, _ = R.reduce(donut, ratio=0.1, config=R.ReduceConfig(seed=1))
+    b, _ = R.reduce(donut, ratio=0.1, config=R.ReduceConfig(seed=1))
+    c, _ = R.reduce(donut, ratio=0.1, config=R.ReduceConfig(seed=2))
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert not np.array_equal(np.asarray(a.means), np.asarray(c.means))
+
+
+def test_second_call_does_not_recompile(donut):
+    R.reduce(donut, ratio=0.1)
+    sizes = [f._cache_size() for f in (R._prepare, R._partition, R._solve_batch, R._assemble)]
+    moved = donut.replace(means=donut.means + 0.01)
+    R.reduce(moved, ratio=0.1)
+    assert sizes == [f._cache_size() for f in (R._prepare, R._partition, R._solve_batch,
+                                              R._assemble)]
+
+
+def test_info_reports_the_run(sh3):
+    out, info = R.reduce(sh3, ratio=0.2, config=R.ReduceConfig(
+        partition=PartitionConfig(block_size=64)))
+    assert info.input_count == sh3.count and info.output_count == out.count
+    assert info.depth == 8 and info.num_blocks == 256 and info.block_size <= 64
+    assert 1 <= info.iterations_mean <= info.iterations_max <= 100
+    assert info.objective > 0 and info.reseeded >= 0
+    assert set(info.seconds) == {"partition", "solve", "assemble", "total"}
+
+
+def test_pipeline_matches_pure_reduce_mixture_under_jit(donut):
+    """`reduce` (host presort, batches) and the jit-able `reduce_mixture` agree."""
+    config = R.ReduceConfig(seed=5, batch_size=100)
+    count = 4562
+    out, info = R.reduce(donut, count=count, config=config)
+    covs = covariances(donut)
+    weights = jnp.maximum(opacities(donut), config.min_weight)
+    pure = jax.jit(chex.assert_max_traces(
+        lambda m, c, w: R.reduce_mixture(m, c, w, count, config), n=1))
+    result, _ = pure(jnp.asarray(donut.means), covs, weights)
+    quotas = R.block_quotas(donut.count, info.depth, count)
+    means, _, comp_w = R.flatten_components(result, quotas)
+    np.testing.assert_allclose(np.asarray(means), np.asarray(out.means), atol=1e-6)
+    assert float(jnp.sum(comp_w)) == pytest.approx(float(jnp.sum(weights)), rel=1e-4)
+    np.testing.assert_allclose(float(jnp.sum(result.objective)), info.objective, rtol=1e-5)
+
+
+def _two_clusters():
+    """Two tight groups of Gaussians far apart, so count=2 puts each group in one cluster."""
+    rng = np.random.default_rng(0)
+    centres = np.array([[0.0, 0, 0], [10.0, 0, 0]])
+    means = np.concatenate([c + 0.01 * rng.normal(size=(5, 3)) for c in centres])
+    n = len(means)
+    alpha = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95])
+    sh_dc = rng.normal(size=(n, 3))
+    sh_rest = rng.normal(size=(n, 3, 3))
+    scene = Scene(means.astype(np.float32), np.full((n, 3), -4.0, np.float32),
+                  np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                  np.log(alpha / (1 - alpha)).astype(np.float32), sh_dc.astype(np.float32),
+                  sh_rest.astype(np.float32), {"tag": np.arange(n, dtype=np.int32)})
+    return scene, alpha, sh_dc, sh_rest
+
+
+@pytest.mark.parametrize("cost", ["frobenius", "kl"])
+def test_blend_and_union_by_hand(cost):
+    scene, alpha, sh_dc, sh_rest = _two_clusters()
+    config = R.ReduceConfig(colour="blend", opacity="union", gmr=gmr.GMRConfig(cost=cost),
+                            partition=PartitionConfig(depth=0))
+    out, _ = R.reduce(scene, count=2, config=config)
+    order = np.argsort(np.asarray(out.means)[:, 0])
+    for k, members in enumerate([slice(0, 5), slice(5, 10)]):
+        j = order[k]
+        a = alpha[members]
+        # Clustering weights are opacities, so the merged mean is alpha-weighted.
+        np.testing.assert_allclose(np.asarray(out.means)[j],
+                                   (a @ scene.means[members]) / a.sum(), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(out.sh_dc)[j], a @ sh_dc[members] / a.sum(),
+                                   atol=1e-5)
+        np.testing.assert_allclose(np.asarray(out.sh_rest)[j],
+                                   np.einsum("s,sij->ij", a, sh_rest[members]) / a.sum(),
+                                   atol=1e-5)
+        union = min(1 - np.prod(1 - a), 0.99)
+        got = 1 / (1 + np.exp(-float(out.opacity_logits[j])))
+        assert got == pytest.approx(union, rel=1e-4)
+
+
+def test_nearest_copies_donor_appearance_and_extras():
+    scene, alpha, sh_dc, _ = _two_clusters()
+    config = R.ReduceConfig(partition=PartitionConfig(depth=0))
+    out, _ = R.reduce(scene, count=2, config=config)
+    for j in range(2):
+        donor = int(out.extras["tag"][j])
+        np.testing.assert_array_equal(np.asarray(out.sh_dc)[j], scene.sh_dc[donor])
+        assert float(out.opacity_logits[j]) == scene.opacity_logits[donor]
+        # The donor is the original cheapest to the component under the cost.
+        d = np.sum((scene.means - np.asarray(out.means)[j]) ** 2, 1)
+        assert donor == int(np.argmin(d))
+
+
+def test_moment_matched_merge_covers_members():
+    scene, alpha, *_ = _two_clusters()
+    cfg = lambda update: R.ReduceConfig(partition=PartitionConfig(depth=0),  # noqa: E731
+                                        gmr=gmr.GMRConfig(covariance_update=update))
+    mean_cov, _ = R.reduce(scene, count=2, config=cfg("mean"))
+    moment, _ = R.reduce(scene, count=2, config=cfg("moment"))
+    # The members spread ~0.01 around their centre; each has std exp(-4) ~ 0.018.
+    small = np.exp(np.asarray(mean_cov.log_scales)).max()
+    big = np.exp(np.asarray(moment.log_scales)).max()
+    assert small == pytest.approx(np.exp(-4.0), rel=1e-3) and big > small
+
+
+def test_reference_preset():
+    config = R.ReduceConfig.reference()
+    assert config.gmr.cost == "frobenius" and config.gmr.atol == 1e-5 and config.gmr.rtol == 0
+    assert config.partition.depth == 10 and config.min_variance == 1e-6
