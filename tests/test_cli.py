@@ -1,5 +1,6 @@
 """The ghap-jax command line: outputs, JSON, exit codes, and no partial files."""
 
+import importlib
 import json
 import subprocess
 import sys
@@ -97,7 +98,7 @@ def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("ghap_jax.reduce.reduce", interrupted)
+    monkeypatch.setattr(importlib.import_module("ghap_jax.reduce"), "reduce", interrupted)
     out = tmp_path / "out.ply"
     assert run("reduce", SH3, out, "--ratio", 0.5) == 130
     assert not out.exists()

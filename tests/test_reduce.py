@@ -1,5 +1,7 @@
 """The reduction pipeline on real scenes: exact counts, determinism, appearance rules."""
 
+import importlib
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -7,9 +9,12 @@ import numpy as np
 import pytest
 
 from conftest import DONUT, SH3, load
-from ghap_jax import gmr, reduce as R
+from ghap_jax import gmr
 from ghap_jax.partition import PartitionConfig
 from ghap_jax.scene import Scene, covariances, opacities
+
+# The package re-exports the function `reduce`, which shadows the module attribute.
+R = importlib.import_module("ghap_jax.reduce")
 
 
 @pytest.mark.parametrize("path", [DONUT, SH3], ids=["donut", "sh3"])
