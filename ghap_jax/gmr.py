@@ -225,6 +225,133 @@ def _reseed(comp_means, comp_covs6, empty, served, weights, means, covs6):
     return comp_means, comp_covs6, jnp.sum(target)
 
 
+class BlockFrame(NamedTuple):
+    """A block in the solver's working frame (centred; unit variance for the kl cost).
+
+    Attributes:
+      x: (s, 3) means in the frame. covs6: (s, 6) covariances in the frame.
+      w: (s,) weights normalised to sum 1 over valid rows (0 on padding).
+      origin: (3,); unit: () scale of the frame; total: () sum of the input weights.
+      valid: (s,) bool. used: (m,) bool, the first `quota` component slots.
+    """
+
+    x: jax.Array
+    covs6: jax.Array
+    w: jax.Array
+    origin: jax.Array
+    unit: jax.Array
+    total: jax.Array
+    valid: jax.Array
+    used: jax.Array
+
+
+class LoopState(NamedTuple):
+    """The majorisation loop's carry, resumable (components are in the block's frame).
+
+    Attributes:
+      means: (m, 3); covs6: (m, 6); previous: () last objective (inf before the first);
+      iterations: () int; reseeded: () int; history: (max_iters,); done: () bool.
+    """
+
+    means: jax.Array
+    covs6: jax.Array
+    previous: jax.Array
+    iterations: jax.Array
+    reseeded: jax.Array
+    history: jax.Array
+    done: jax.Array
+
+
+def block_frame(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
+                quota: jax.Array, m: int, config: GMRConfig) -> BlockFrame:
+    """Move a padded block into the solver's frame (see `reduce_block` for the shapes)."""
+    s = means.shape[0]
+    chex.assert_shape([means, covs, weights, valid], [(s, 3), (s, 3, 3), (s,), (s,)])
+    covs6 = to_sym6(covs)
+    covs6 = jnp.where(valid[:, None], covs6, jnp.asarray([1.0, 1, 1, 0, 0, 0], covs6.dtype))
+    # Both costs are translation invariant: centre the block so float32 differences stay
+    # small. KL is also scale invariant: rescale to unit variance so determinants of
+    # tiny Gaussians (1e-4 units across) neither underflow nor lose precision.
+    total = jnp.sum(jnp.where(valid, weights, 0.0))
+    w = jnp.where(valid, weights, 0.0) / jnp.where(total > 0, total, 1.0)
+    origin = jnp.sum(w[:, None] * means, 0)
+    if config.cost == "kl":
+        var = jnp.sum(w * (covs6[:, 0] + covs6[:, 1] + covs6[:, 2])) / 3.0
+        unit = jnp.sqrt(jnp.where(var > 0, var, 1.0))
+    else:
+        unit = jnp.asarray(1.0, means.dtype)
+    return BlockFrame(x=(means - origin) / unit, covs6=covs6 / (unit * unit), w=w,
+                      origin=origin, unit=unit, total=total, valid=valid,
+                      used=jnp.arange(m) < quota)
+
+
+def start_state(frame: BlockFrame, init_index: jax.Array, config: GMRConfig) -> LoopState:
+    """The loop's first state: components on the Gaussians `init_index` (m,)."""
+    dtype = frame.x.dtype
+    return LoopState(means=frame.x[init_index], covs6=frame.covs6[init_index],
+                     previous=jnp.asarray(jnp.inf, dtype), iterations=jnp.int32(0),
+                     reseeded=jnp.int32(0), history=jnp.full(config.max_iters, jnp.nan, dtype),
+                     done=~jnp.any(frame.used))
+
+
+def _costs(frame: BlockFrame, comp_means, comp_covs6, config: GMRConfig) -> jax.Array:
+    c = cost_matrix(frame.x, frame.covs6, comp_means, comp_covs6, config.cost)
+    return jnp.where(frame.used[None, :], c, _BIG)
+
+
+def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
+            max_iters: int | None = None) -> LoopState:
+    """Run assignment/update rounds until converged or `max_iters` rounds in all.
+
+    `max_iters` (default `config.max_iters`) lets a caller stop early and resume later
+    from the returned state with the same result as one uninterrupted run.
+    """
+    cap = config.max_iters if max_iters is None else min(max_iters, config.max_iters)
+    m = frame.used.shape[0]
+
+    def body(st: LoopState) -> LoopState:
+        assignment, served, objective = _assign(_costs(frame, st.means, st.covs6, config),
+                                                frame.w)
+        mass, new_means, new_covs = _barycentres(frame.x, frame.covs6, frame.w, assignment, m,
+                                                 config.moment_matching)
+        # An empty component keeps its place until it is re-seeded.
+        new_means = jnp.where(mass[:, None] > 0, new_means, st.means)
+        new_covs = jnp.where(mass[:, None] > 0, new_covs, st.covs6)
+        empty = frame.used & (mass <= 0)
+        new_means, new_covs, moved = _reseed(new_means, new_covs, empty, served, frame.w,
+                                             frame.x, frame.covs6)
+        done = jnp.isfinite(st.previous) & (jnp.abs(st.previous - objective) <= jnp.maximum(
+            config.atol, config.rtol * st.previous))
+        return LoopState(new_means, new_covs, objective, st.iterations + 1,
+                         st.reseeded + moved, st.history.at[st.iterations].set(objective), done)
+
+    def cond(st: LoopState) -> jax.Array:
+        return (st.iterations < cap) & ~st.done
+
+    return jax.lax.while_loop(cond, body, state)
+
+
+def finish(frame: BlockFrame, state: LoopState, config: GMRConfig) -> BlockResult:
+    """The final assignment, donors and objective for the state's components."""
+    m = frame.used.shape[0]
+    active = jnp.any(frame.used)
+    final_cost = _costs(frame, state.means, state.covs6, config)
+    assignment, _, objective = _assign(final_cost, frame.w)
+    mass = jax.ops.segment_sum(frame.w, assignment, num_segments=m)
+    nearest = jnp.argmin(jnp.where(frame.valid[:, None], final_cost, jnp.inf), axis=0)
+    return BlockResult(
+        means=state.means * frame.unit + frame.origin,
+        covs=from_sym6(state.covs6) * (frame.unit * frame.unit),
+        weights=jnp.where(frame.used, mass * frame.total, 0.0),
+        assignment=jnp.where(frame.valid & active, assignment, 0),
+        nearest=jnp.where(frame.used, nearest, 0),
+        objective=jnp.where(active, objective * frame.total, 0.0),
+        iterations=state.iterations,
+        reseeded=state.reseeded,
+        history=state.history * frame.total,
+    )
+
+
 def reduce_block(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
                  quota: jax.Array, init_index: jax.Array,
                  config: GMRConfig = GMRConfig()) -> BlockResult:
@@ -243,68 +370,8 @@ def reduce_block(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: j
     Returns:
       `BlockResult`; components j >= quota are unused (zero weight).
     """
-    s, m = means.shape[0], init_index.shape[0]
-    chex.assert_shape([means, covs, weights, valid], [(s, 3), (s, 3, 3), (s,), (s,)])
-    covs = to_sym6(covs)
-    covs = jnp.where(valid[:, None], covs, jnp.asarray([1.0, 1, 1, 0, 0, 0], covs.dtype))
-    # Both costs are translation invariant: centre the block so float32 differences stay
-    # small. KL is also scale invariant: rescale to unit variance so determinants of
-    # tiny Gaussians (1e-4 units across) neither underflow nor lose precision.
-    total = jnp.sum(jnp.where(valid, weights, 0.0))
-    w = jnp.where(valid, weights, 0.0) / jnp.where(total > 0, total, 1.0)
-    origin = jnp.sum(w[:, None] * means, 0)
-    if config.cost == "kl":
-        var = jnp.sum(w * (covs[:, 0] + covs[:, 1] + covs[:, 2])) / 3.0
-        unit = jnp.sqrt(jnp.where(var > 0, var, 1.0))
-    else:
-        unit = jnp.asarray(1.0, means.dtype)
-    x = (means - origin) / unit
-    covs = covs / (unit * unit)
-    used = jnp.arange(m) < quota
-    active = quota > 0
-
-    def costs(comp_means, comp_covs):
-        c = cost_matrix(x, covs, comp_means, comp_covs, config.cost)
-        return jnp.where(used[None, :], c, _BIG)
-
-    def body(state):
-        comp_means, comp_covs, prev, it, reseeded, hist, _ = state
-        assignment, served, objective = _assign(costs(comp_means, comp_covs), w)
-        mass, new_means, new_covs = _barycentres(x, covs, w, assignment, m,
-                                                 config.moment_matching)
-        # An empty component keeps its place until it is re-seeded.
-        new_means = jnp.where(mass[:, None] > 0, new_means, comp_means)
-        new_covs = jnp.where(mass[:, None] > 0, new_covs, comp_covs)
-        empty = used & (mass <= 0)
-        new_means, new_covs, moved = _reseed(new_means, new_covs, empty, served, w, x, covs)
-        done = jnp.isfinite(prev) & (
-            jnp.abs(prev - objective) <= jnp.maximum(config.atol, config.rtol * prev))
-        hist = hist.at[it].set(objective)
-        return (new_means, new_covs, objective, it + 1, reseeded + moved, hist, done)
-
-    def cond(state):
-        *_, it, _, _, done = state
-        return active & (it < config.max_iters) & ~done
-
-    init = (x[init_index], covs[init_index], jnp.asarray(jnp.inf, x.dtype), jnp.int32(0),
-            jnp.int32(0), jnp.full(config.max_iters, jnp.nan, x.dtype), jnp.asarray(False))
-    comp_means, comp_covs, _, iterations, reseeded, hist, _ = jax.lax.while_loop(
-        cond, body, init)
-    final_cost = costs(comp_means, comp_covs)
-    assignment, _, objective = _assign(final_cost, w)
-    mass = jax.ops.segment_sum(w, assignment, num_segments=m)
-    nearest = jnp.argmin(jnp.where(valid[:, None], final_cost, jnp.inf), axis=0)
-    return BlockResult(
-        means=comp_means * unit + origin,
-        covs=from_sym6(comp_covs) * (unit * unit),
-        weights=jnp.where(used, mass * total, 0.0),
-        assignment=jnp.where(valid & active, assignment, 0),
-        nearest=jnp.where(used, nearest, 0),
-        objective=jnp.where(active, objective * total, 0.0),
-        iterations=iterations,
-        reseeded=reseeded,
-        history=hist * total,
-    )
+    frame = block_frame(means, covs, weights, valid, quota, init_index.shape[0], config)
+    return finish(frame, iterate(frame, start_state(frame, init_index, config), config), config)
 
 
 def reduce_blocks(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,

@@ -36,6 +36,8 @@ class ReduceConfig:
         cluster's opacity mass, 1 - prod(1 - alpha_i), capped at 0.99.
       seed: seed of the random initialisation (one key per block is split from it).
       batch_size: blocks solved together (bounds peak memory).
+      first_pass_iters: rounds every block gets in the first pass; the few blocks still
+        unconverged then are resumed together (see `_solve`). Changes no result.
       min_variance: absolute eigenvalue floor when turning covariances back into scales
         (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
         1e-7 of the largest eigenvalue always applies.
@@ -48,6 +50,7 @@ class ReduceConfig:
     opacity: Literal["nearest", "union"] = "nearest"
     seed: int = 0
     batch_size: int = 256
+    first_pass_iters: int = 12
     min_variance: float = 0.0
     min_weight: float = 1e-6
 
@@ -184,15 +187,88 @@ def _partition(means, presorted, depth: int, axis: str) -> partition.Blocks:
     return partition.kd_blocks(means, depth, axis, presorted)
 
 
-@functools.partial(jax.jit, static_argnames=("m", "config"))
-def _solve_batch(means, covs, weights, blocks: partition.Blocks, quotas, keys, m: int,
-                 config: gmr.GMRConfig) -> gmr.BlockResult:
+def _frames(means, covs, weights, blocks: partition.Blocks, quotas, m: int,
+            config: gmr.GMRConfig) -> gmr.BlockFrame:
     bm, bc, bw = _gather_blocks(means, covs, weights, blocks)
+    return jax.vmap(lambda *a: gmr.block_frame(*a, m=m, config=config))(
+        bm, bc, bw, blocks.mask, quotas)
 
-    def one(mu, cov, w, ok, q, key):
-        return gmr.reduce_block(mu, cov, w, ok, q, gmr.random_init(key, ok, m), config)
 
-    return jax.vmap(one)(bm, bc, bw, blocks.mask, quotas, keys)
+@functools.partial(jax.jit, static_argnames=("m", "config", "cap"))
+def _start_batch(means, covs, weights, blocks: partition.Blocks, quotas, keys, m: int,
+                 config: gmr.GMRConfig, cap: int) -> gmr.LoopState:
+    frames = _frames(means, covs, weights, blocks, quotas, m, config)
+
+    def one(frame, key):
+        state = gmr.start_state(frame, gmr.random_init(key, frame.valid, m), config)
+        return gmr.iterate(frame, state, config, max_iters=cap)
+
+    return jax.vmap(one)(frames, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("m", "config"))
+def _resume_batch(means, covs, weights, blocks: partition.Blocks, quotas,
+                  states: gmr.LoopState, m: int, config: gmr.GMRConfig) -> gmr.LoopState:
+    frames = _frames(means, covs, weights, blocks, quotas, m, config)
+    return jax.vmap(lambda f, st: gmr.iterate(f, st, config))(frames, states)
+
+
+@functools.partial(jax.jit, static_argnames=("m", "config"))
+def _finish_batch(means, covs, weights, blocks: partition.Blocks, quotas,
+                  states: gmr.LoopState, m: int, config: gmr.GMRConfig) -> gmr.BlockResult:
+    frames = _frames(means, covs, weights, blocks, quotas, m, config)
+    return jax.vmap(lambda f, st: gmr.finish(f, st, config))(frames, states)
+
+
+def _take_blocks(blocks: partition.Blocks, rows) -> partition.Blocks:
+    return partition.Blocks(blocks.index[rows], blocks.mask[rows])
+
+
+def _concat(parts):
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
+
+
+def _solve(means, covs, weights, blocks: partition.Blocks, quotas: np.ndarray, keys,
+           m: int, config: ReduceConfig, progress) -> gmr.BlockResult:
+    """All blocks in two passes, so a few slow blocks don't hold up a whole batch.
+
+    Pass 1 runs every block for at most `config.first_pass_iters` rounds, in batches.
+    Pass 2 gathers the blocks still unconverged (usually a few percent) and runs them to
+    the end, in a batch padded to a power of two so its compilation is reused. Resuming
+    from the saved loop state gives the same result as one uninterrupted run.
+    """
+    num_blocks = quotas.shape[0]
+    batch = min(config.batch_size, num_blocks)
+    pad = (-num_blocks) % batch
+    rows = np.concatenate([np.arange(num_blocks), np.zeros(pad, np.int64)])
+    quotas_j = jnp.asarray(quotas, jnp.int32)
+    states = []
+    for start in range(0, num_blocks + pad, batch):
+        sel = rows[start:start + batch]
+        states.append(_start_batch(means, covs, weights, _take_blocks(blocks, sel),
+                                   quotas_j[sel], keys[sel], m, config.gmr,
+                                   config.first_pass_iters))
+        if progress is not None:
+            jax.block_until_ready(states[-1].done)
+            progress(min(start + batch, num_blocks), num_blocks)
+    state = jax.tree_util.tree_map(lambda x: x[:num_blocks], _concat(states))
+    todo = np.flatnonzero(~np.asarray(state.done) &
+                          (np.asarray(state.iterations) < config.gmr.max_iters))
+    for start in range(0, todo.size, batch):
+        sel = todo[start:start + batch]
+        size = min(batch, 1 << max(int(sel.size - 1).bit_length(), 3))
+        padded = np.concatenate([sel, np.full(size - sel.size, sel[0])])
+        sub = jax.tree_util.tree_map(lambda x: x[padded], state)
+        sub = _resume_batch(means, covs, weights, _take_blocks(blocks, padded),
+                            quotas_j[padded], sub, m, config.gmr)
+        state = jax.tree_util.tree_map(lambda x, y: x.at[sel].set(y[:sel.size]), state, sub)
+    results = []
+    for start in range(0, num_blocks + pad, batch):
+        sel = rows[start:start + batch]
+        results.append(_finish_batch(means, covs, weights, _take_blocks(blocks, sel),
+                                     quotas_j[sel], jax.tree_util.tree_map(lambda x: x[sel], state),
+                                     m, config.gmr))
+    return jax.tree_util.tree_map(lambda x: x[:num_blocks], _concat(results))
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -272,22 +348,7 @@ def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None
     num_blocks = quotas.shape[0]
     m = max(int(quotas.max()), 1)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), num_blocks)
-    batch = min(config.batch_size, num_blocks)
-    pad = (-num_blocks) % batch
-    padded = lambda a: jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])  # noqa: E731
-    all_blocks = partition.Blocks(padded(blocks.index), padded(blocks.mask))
-    all_quotas, all_keys = padded(jnp.asarray(quotas, jnp.int32)), padded(keys)
-    parts = []
-    for start in range(0, num_blocks + pad, batch):
-        sl = slice(start, start + batch)
-        part = _solve_batch(means, covs, weights,
-                            partition.Blocks(all_blocks.index[sl], all_blocks.mask[sl]),
-                            all_quotas[sl], all_keys[sl], m, config.gmr)
-        parts.append(part)
-        if progress is not None:
-            jax.block_until_ready(part.objective)
-            progress(min(start + batch, num_blocks), num_blocks)
-    result = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:num_blocks], *parts)
+    result = _solve(means, covs, weights, blocks, quotas, keys, m, config, progress)
     jax.block_until_ready(result)
     seconds["solve"] = time.perf_counter() - t1
 

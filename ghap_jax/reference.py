@@ -2,7 +2,8 @@
 
 Written the way the released reference code is structured (one block at a time, explicit
 matrices, float64) and sharing no code with `ghap_jax.gmr`, so that agreement between the
-two means something. It is slow on purpose-free grounds: do not use it for real work.
+two means something. Vectorised within a block only, as the reference is; for real work
+use `ghap_jax.reduce`.
 """
 
 from __future__ import annotations
@@ -10,27 +11,21 @@ from __future__ import annotations
 import numpy as np
 
 
-def pair_cost(mu_i: np.ndarray, cov_i: np.ndarray, mu_j: np.ndarray, cov_j: np.ndarray,
-              cost: str) -> float:
-    """c(phi_i, phi_j) for one pair, from the textbook formulas."""
-    if cost == "frobenius":
-        return float(np.sum((mu_i - mu_j) ** 2) + np.sum((cov_i - cov_j) ** 2))
-    if cost == "kl":
-        prec = np.linalg.inv(cov_j)
-        d = mu_j - mu_i
-        _, logdet_j = np.linalg.slogdet(cov_j)
-        _, logdet_i = np.linalg.slogdet(cov_i)
-        return float(0.5 * (np.trace(prec @ cov_i) + d @ prec @ d - 3.0 + logdet_j - logdet_i))
-    raise ValueError(cost)
-
-
 def cost_matrix(means, covs, comp_means, comp_covs, cost: str) -> np.ndarray:
-    """(s, m) matrix of `pair_cost`, by double loop."""
-    out = np.empty((len(means), len(comp_means)))
-    for i in range(len(means)):
-        for j in range(len(comp_means)):
-            out[i, j] = pair_cost(means[i], covs[i], comp_means[j], comp_covs[j], cost)
-    return out
+    """(s, m) costs from the textbook formulas on explicit (s, m, 3, 3) tensors (float64)."""
+    means, covs = np.asarray(means, np.float64), np.asarray(covs, np.float64)
+    comp_means, comp_covs = np.asarray(comp_means, np.float64), np.asarray(comp_covs, np.float64)
+    d = means[:, None, :] - comp_means[None, :, :]
+    if cost == "frobenius":
+        return np.sum(d**2, -1) + np.sum((covs[:, None] - comp_covs[None]) ** 2, (-1, -2))
+    if cost == "kl":
+        prec = np.linalg.inv(comp_covs)
+        trace = np.einsum("mij,sji->sm", prec, covs)
+        mahal = np.einsum("smi,mij,smj->sm", d, prec, d)
+        logdet_comp = np.linalg.slogdet(comp_covs)[1]
+        logdet = np.linalg.slogdet(covs)[1]
+        return 0.5 * (trace + mahal - 3.0 + logdet_comp[None, :] - logdet[:, None])
+    raise ValueError(cost)
 
 
 def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,

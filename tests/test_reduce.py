@@ -58,10 +58,10 @@ def test_same_seed_same_output_other_seed_differs(donut):
 
 def test_second_call_does_not_recompile(donut):
     R.reduce(donut, ratio=0.1)
-    sizes = [f._cache_size() for f in (R._prepare, R._partition, R._solve_batch, R._assemble)]
+    sizes = [f._cache_size() for f in (R._prepare, R._partition, R._start_batch, R._finish_batch, R._assemble)]
     moved = donut.replace(means=donut.means + 0.01)
     R.reduce(moved, ratio=0.1)
-    assert sizes == [f._cache_size() for f in (R._prepare, R._partition, R._solve_batch,
+    assert sizes == [f._cache_size() for f in (R._prepare, R._partition, R._start_batch, R._finish_batch,
                                               R._assemble)]
 
 
