@@ -41,11 +41,19 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 
-def _progress_bar(total: int, desc: str, enabled: bool):
+def _reduce_with_progress(scene, config, **amount):
+    """`ghap_jax.reduce` with a block progress bar on stderr when it is a terminal."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="block", disable=not enabled, leave=False,
-                file=sys.stderr)
+    from ghap_jax.reduce import reduce
+
+    with tqdm(total=0, desc="reducing", unit="block", disable=not sys.stderr.isatty(),
+              leave=False, file=sys.stderr) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        return reduce(scene, config=config, progress=progress, **amount)
 
 
 def _scene_summary(scene, path: Path) -> dict:
@@ -126,9 +134,13 @@ def _reduce_config(args: argparse.Namespace):
 
 def cmd_reduce(args: argparse.Namespace) -> int:
     from ghap_jax.io import write_scene
-    from ghap_jax.reduce import reduce, target_count
+    from ghap_jax.reduce import target_count
 
     inp, out = Path(args.input), Path(args.output)
+    if args.ratio is not None and not 0.0 < args.ratio < 1.0:
+        raise UsageError(f"ratio must be strictly between 0 and 1, got {args.ratio}")
+    if args.count is not None and args.count < 1:
+        raise UsageError(f"count must be at least 1, got {args.count}")
     _check_output(inp, out, args.force)
     config = _reduce_config(args)
     t0 = time.perf_counter()
@@ -138,13 +150,7 @@ def cmd_reduce(args: argparse.Namespace) -> int:
         count = target_count(scene.count, args.ratio, args.count)
     except ValueError as err:
         raise UsageError(f"{inp}: {err}") from None
-    show = sys.stderr.isatty()
-    with _progress_bar(0, "reducing", show) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
-        reduced, info = reduce(scene, count=count, config=config, progress=progress)
+    reduced, info = _reduce_with_progress(scene, config, count=count)
     t1 = time.perf_counter()
     write_scene(reduced, out)
     t_write = time.perf_counter() - t1
@@ -183,12 +189,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"built a procedural scene of {scene.count:,} Gaussians "
           f"(torus, sphere, ground) in {time.perf_counter() - t0:.2f} s")
     config = ReduceConfig()
-    with _progress_bar(0, "reducing", sys.stderr.isatty()) as bar:
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
-        reduced, info = reduce(scene, ratio=0.1, config=config, progress=progress)
+    reduced, info = _reduce_with_progress(scene, config, ratio=0.1)
     seconds = info.seconds
     print(f"reduced to {info.output_count:,} Gaussians (10%) with GHAP: "
           f"{info.num_blocks} KD-tree blocks of <= {info.block_size}, "
