@@ -55,7 +55,7 @@ def _truncated_ply(path):
 
 @pytest.mark.parametrize("make_input,extra,code,message", [
     (None, ["--ratio", "0.1"], 1, "no such file"),
-    (_truncated_ply, ["--ratio", "0.1"], 1, "unreadable PLY"),
+    (_truncated_ply, ["--ratio", "0.1"], 1, "truncated"),
     (_nan_ply, ["--ratio", "0.1"], 1, "NaN or infinite means"),
     ("donut", ["--ratio", "0"], 2, "ratio must be strictly between 0 and 1"),
     ("donut", ["--ratio", "1"], 2, "ratio must be strictly between 0 and 1"),

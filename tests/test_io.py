@@ -5,8 +5,8 @@ import plyfile
 import pytest
 
 from conftest import BIKER, DONUT, INRIA_PLYS, SH3, load
-from ghap_jax.io import SceneFormatError, read_scene, write_ply
-from ghap_jax.scene import OPACITY_LOGIT_LIMIT, SH_C0
+from ghap_jax.io import SceneFormatError, read_scene, write_ply, write_scene
+from ghap_jax.scene import OPACITY_LOGIT_LIMIT, SH_C0, Scene
 
 
 def _leaves(scene):
@@ -48,7 +48,7 @@ def test_degree_and_normals_detected():
 
 
 def _encode_splat(scene) -> bytes:
-    """Independent .splat encoder (antimatter15 byte layout, ALGORITHM.md §7)."""
+    """Independent .splat encoder for the reader test (antimatter15 layout, ALGORITHM.md §7)."""
     n = scene.count
     rec = np.zeros(n, dtype=[("pos", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4),
                              ("rot", "u1", 4)])
@@ -137,7 +137,7 @@ def test_truncated_file(tmp_path):
     data = DONUT.read_bytes()
     path = tmp_path / "cut.ply"
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(SceneFormatError, match="unreadable PLY"):
+    with pytest.raises(SceneFormatError, match="truncated"):
         read_scene(path)
 
 
@@ -147,11 +147,6 @@ def test_wrong_element(tmp_path):
     plyfile.PlyData([plyfile.PlyElement.describe(data, "face")]).write(str(path))
     with pytest.raises(SceneFormatError, match="no 'vertex' element"):
         read_scene(path)
-
-
-def test_compressed_ply_is_named(tmp_path):
-    with pytest.raises(SceneFormatError, match="compressed PLY"):
-        read_scene(BIKER.parent / "biker.compressed.ply")
 
 
 @pytest.mark.parametrize("name,content,message", [
@@ -196,3 +191,108 @@ def test_write_replaces_atomically(tmp_path):
     write_ply(load(DONUT), out)
     assert read_scene(out).count == load(DONUT).count
     assert [p.name for p in tmp_path.iterdir()] == ["out.ply"]
+
+
+# --- other formats: the biker ships as compressed PLY and spz v4 besides the decoded PLY ---
+
+def _unit(q):
+    q = np.asarray(q, np.float64)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _alpha(scene):
+    return 1 / (1 + np.exp(-np.asarray(scene.opacity_logits, np.float64)))
+
+
+def test_compressed_ply_matches_decoded_biker():
+    ref = load(BIKER)
+    got = read_scene(BIKER.parent / "biker.compressed.ply")
+    assert got.count == ref.count and got.sh_degree == 0
+    np.testing.assert_allclose(got.means, ref.means, atol=1e-6)
+    np.testing.assert_allclose(got.log_scales, ref.log_scales, atol=1e-5)
+    np.testing.assert_allclose(got.sh_dc, ref.sh_dc, atol=1e-5)
+    np.testing.assert_allclose(_alpha(got), _alpha(ref), atol=1e-6)
+    assert np.min(np.abs(np.sum(_unit(got.quats) * _unit(ref.quats), 1))) > 0.99999
+
+
+def test_spz_v4_matches_decoded_biker():
+    pytest.importorskip("zstandard", reason="spz v4 needs the optional zstandard package")
+    ref = load(BIKER)
+    got = read_scene(BIKER.parent / "biker.spz")
+    assert got.count == ref.count
+    # 12 fractional bits: half a step is 2^-13; positions come back in the PLY frame.
+    np.testing.assert_allclose(got.means, ref.means, atol=2.0**-13 + 1e-6)
+    np.testing.assert_allclose(got.sh_dc, ref.sh_dc, atol=0.5 / 255 / 0.15 + 1e-4)
+    np.testing.assert_allclose(_alpha(got), _alpha(ref), atol=0.5 / 255 + 1e-6)
+    inside = np.asarray(ref.log_scales) > -10  # spz clamps log-scales to [-10, 6]
+    np.testing.assert_allclose(np.asarray(got.log_scales)[inside],
+                               np.asarray(ref.log_scales)[inside], atol=1 / 32 + 1e-5)
+    assert np.quantile(np.abs(np.sum(_unit(got.quats) * _unit(ref.quats), 1)), 0.001) > 0.9999
+
+
+@pytest.mark.parametrize("path", [SH3, DONUT], ids=["sh3", "donut"])
+def test_spz_round_trip(path, tmp_path):
+    scene = load(path)
+    out = tmp_path / "s.spz"
+    write_scene(scene, out)
+    got = read_scene(out)
+    assert got.count == scene.count and got.sh_degree == scene.sh_degree
+    extent = np.abs(scene.means).max()
+    step = 2.0 ** -min(np.floor(22 - np.log2(extent)), 20)  # the writer's fixed point
+    np.testing.assert_allclose(got.means, scene.means, atol=step)
+    np.testing.assert_allclose(got.sh_rest, np.clip(scene.sh_rest, -1, 127 / 128), atol=1 / 256 + 1e-6)
+    assert np.quantile(np.abs(np.sum(_unit(got.quats) * _unit(scene.quats), 1)), 0.001) > 0.999
+
+
+def test_spz_is_stored_in_rub_frame(tmp_path):
+    import gzip
+
+    scene = Scene(np.float32([[1.0, 2.0, 3.0]]), np.float32([[-2.0, -2.0, -2.0]]),
+                  np.float32([[1.0, 0.0, 0.0, 0.0]]), np.float32([0.0]), np.float32([[0.0, 0, 0]]),
+                  np.zeros((1, 3, 3), np.float32), {})
+    out = tmp_path / "one.spz"
+    write_scene(scene, out)
+    data = gzip.decompress(out.read_bytes())
+    bits = data[13]
+    raw = np.frombuffer(data[16:25], np.uint8).reshape(3, 3).astype(np.int64)
+    fixed = raw[:, 0] | (raw[:, 1] << 8) | (raw[:, 2] << 16)
+    fixed = np.where(fixed >= 1 << 23, fixed - (1 << 24), fixed)
+    np.testing.assert_allclose(fixed / 2.0**bits, [1.0, -2.0, -3.0], atol=1e-5)
+    np.testing.assert_allclose(read_scene(out).means, scene.means, atol=1e-5)
+
+
+def test_splat_round_trip(tmp_path):
+    scene = load(DONUT)
+    out = tmp_path / "d.splat"
+    write_scene(scene, out)
+    assert out.read_bytes() == _encode_splat(scene)  # the independent encoder agrees
+    got = read_scene(out)
+    np.testing.assert_array_equal(got.means, scene.means)
+
+
+def test_write_unknown_format(tmp_path):
+    with pytest.raises(SceneFormatError, match="cannot write"):
+        write_scene(load(SH3), tmp_path / "x.obj")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("count", [10**12, 45_625])
+def test_lying_vertex_count_is_refused_before_reading(tmp_path, count):
+    raw = DONUT.read_bytes()
+    lied = raw.replace(b"element vertex 45624", f"element vertex {count}".encode(), 1)
+    path = tmp_path / "lie.ply"
+    path.write_bytes(lied)
+    with pytest.raises(SceneFormatError, match="truncated or lying header"):
+        read_scene(path)
+
+
+@pytest.mark.parametrize("data,message", [
+    (b"\x1f\x8b\x08\x00garbage", "corrupt gzip"),
+    (b"NGSP" + b"\x00" * 40, "spz"),
+    (b"hello world, not an spz file at all....", "not an spz file"),
+])
+def test_bad_spz(tmp_path, data, message):
+    path = tmp_path / "bad.spz"
+    path.write_bytes(data)
+    with pytest.raises(SceneFormatError, match=message):
+        read_scene(path)

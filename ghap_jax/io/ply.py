@@ -1,0 +1,206 @@
+"""INRIA-layout 3DGS .ply files (SH degree 0-3, normals optional): read and write.
+
+The header is parsed first, so a file whose header promises more data than it holds is
+refused before anything is allocated, and a PlayCanvas compressed PLY (a `chunk`
+element) is recognised and handed to its own reader.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import plyfile
+
+from ghap_jax.io._common import atomic_output, check_count, check_finite, fail
+from ghap_jax.scene import OPACITY_LOGIT_LIMIT, Scene, as_numpy, sh_degree_of
+
+_POSITION = ("x", "y", "z")
+_NORMALS = ("nx", "ny", "nz")
+_DC = ("f_dc_0", "f_dc_1", "f_dc_2")
+_SCALES = ("scale_0", "scale_1", "scale_2")
+_ROTS = ("rot_0", "rot_1", "rot_2", "rot_3")
+_REQUIRED = _POSITION + _DC + ("opacity",) + _SCALES + _ROTS
+_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
+               "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
+               "float": 4, "float32": 4, "double": 8, "float64": 8}
+_MAX_HEADER = 1 << 20
+
+
+class PlyElementInfo(NamedTuple):
+    """One element of a PLY header: name, count, (property, type) pairs."""
+
+    name: str
+    count: int
+    properties: tuple
+
+
+class PlyHeader(NamedTuple):
+    """A parsed PLY header: format, elements, and the byte offset where data starts."""
+
+    format: str
+    elements: tuple
+    data_offset: int
+
+    def element(self, name: str) -> PlyElementInfo | None:
+        return next((e for e in self.elements if e.name == name), None)
+
+
+def read_ply_header(path: Path) -> PlyHeader:
+    """Parse a PLY header without reading the data; raises SceneFormatError."""
+    with open(path, "rb") as f:
+        head = f.read(_MAX_HEADER)
+    if not head.startswith(b"ply"):
+        raise fail(path, "not a PLY file (it does not start with 'ply')")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise fail(path, "PLY header has no end_header (truncated or not a PLY file)")
+    newline = head.find(b"\n", end)
+    if newline < 0:
+        raise fail(path, "PLY header has no end_header (truncated or not a PLY file)")
+    fmt, elements = None, []
+    for raw in head[:end].decode("ascii", "replace").splitlines()[1:]:
+        words = raw.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append(PlyElementInfo(words[1], int(words[2]), ()))
+        elif words[0] == "property" and elements and len(words) >= 3:
+            last = elements[-1]
+            elements[-1] = last._replace(properties=last.properties + (tuple(words[1:]),))
+        else:
+            raise fail(path, f"malformed PLY header line {raw.strip()!r}")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise fail(path, f"unknown PLY format {fmt!r}")
+    return PlyHeader(fmt, tuple(elements), newline + 1)
+
+
+def _check_sizes(path: Path, header: PlyHeader) -> None:
+    """For binary files, refuse headers that promise more bytes than the file holds."""
+    if header.format == "ascii":
+        return
+    available = path.stat().st_size - header.data_offset
+    for el in header.elements:
+        if any(p[0] == "list" for p in el.properties):
+            return  # variable-size rows: leave the check to the parser
+        row = 0
+        for prop in el.properties:
+            if prop[0] not in _TYPE_BYTES:
+                raise fail(path, f"unknown PLY property type {prop[0]!r} in element {el.name}")
+            row += _TYPE_BYTES[prop[0]]
+        if el.name == "vertex":
+            check_count(path, el.count, row, available)
+        elif el.count * row > available:
+            raise fail(path, f"element {el.name} needs {el.count * row:,} bytes but only "
+                             f"{available:,} follow (truncated or lying header)")
+        available -= el.count * row
+
+
+def load_ply(path: Path) -> tuple[PlyHeader, plyfile.PlyData]:
+    """Header-checked plyfile parse; every failure becomes a one-line SceneFormatError."""
+    header = read_ply_header(path)
+    _check_sizes(path, header)
+    try:
+        return header, plyfile.PlyData.read(str(path))
+    except Exception as err:  # plyfile raises several types for malformed files
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise fail(path, f"unreadable PLY ({reason})") from None
+
+
+def _f_rest_names(names: list[str]) -> list[str]:
+    rest = [n for n in names if n.startswith("f_rest_")]
+    return sorted(rest, key=lambda n: int(n[7:]) if n[7:].isdigit() else -1)
+
+
+def scene_from_vertices(path: Path, data: np.ndarray) -> Scene:
+    """A Scene from an INRIA-layout structured vertex array, validated."""
+    names = list(data.dtype.names or ())
+    missing = [n for n in _REQUIRED if n not in names]
+    if missing:
+        raise fail(path, f"missing vertex properties: {', '.join(missing)}")
+    rest_names = _f_rest_names(names)
+    if rest_names != [f"f_rest_{i}" for i in range(len(rest_names))] or len(rest_names) % 3:
+        raise fail(path, f"f_rest properties are not f_rest_0..f_rest_{len(rest_names) - 1} "
+                         "in a multiple of 3")
+    per_channel = len(rest_names) // 3
+    try:
+        sh_degree_of(per_channel)
+    except ValueError as err:
+        raise fail(path, str(err)) from None
+    n = len(data)
+    if n == 0:
+        raise fail(path, "the scene has no Gaussians")
+
+    def stack(cols) -> np.ndarray:
+        return np.stack([np.asarray(data[c], dtype=np.float32) for c in cols], axis=-1)
+
+    means, log_scales, quats, sh_dc = stack(_POSITION), stack(_SCALES), stack(_ROTS), stack(_DC)
+    rest = stack(rest_names) if rest_names else np.zeros((n, 0), np.float32)
+    # Files store f_rest channel-major: all red coefficients, then green, then blue.
+    sh_rest = np.ascontiguousarray(rest.reshape(n, 3, per_channel).transpose(0, 2, 1))
+    opacity = np.asarray(data["opacity"], dtype=np.float32)
+    check_finite(path, means=means, scales=log_scales, rotations=quats, f_dc=sh_dc,
+                 f_rest=sh_rest)
+    if np.isnan(opacity).any():
+        raise fail(path, f"{int(np.isnan(opacity).sum())} NaN opacity values")
+    opacity = np.where(np.isinf(opacity), np.sign(opacity) * OPACITY_LOGIT_LIMIT, opacity)
+    if not np.all(np.linalg.norm(quats, axis=1) > 0):
+        raise fail(path, "rotations with zero norm")
+    used = set(_REQUIRED) | set(rest_names)
+    extras = {c: np.ascontiguousarray(data[c]) for c in names if c not in used}
+    return Scene(means, log_scales, quats, opacity.astype(np.float32), sh_dc, sh_rest, extras)
+
+
+def read_ply(path: str | os.PathLike) -> Scene:
+    """Read a 3DGS .ply: the INRIA layout, or a PlayCanvas compressed PLY.
+
+    Vertex properties other than the 3DGS ones (normals included) are kept in
+    `Scene.extras` with their file dtype, so a write -> read round trip is bit-exact.
+
+    Raises:
+      SceneFormatError: naming the file and the problem.
+    """
+    path = Path(path)
+    header, ply = load_ply(path)
+    names = [el.name for el in ply.elements]
+    if "chunk" in names:
+        from ghap_jax.io.compressed_ply import scene_from_compressed
+
+        return scene_from_compressed(path, ply)
+    if "vertex" not in names:
+        raise fail(path, f"no 'vertex' element (elements: {', '.join(names) or 'none'})")
+    return scene_from_vertices(path, ply["vertex"].data)
+
+
+def ply_vertex_array(scene: Scene) -> np.ndarray:
+    """The scene as a structured array in the INRIA property order (extras keep their dtype)."""
+    scene = as_numpy(scene)
+    n, k = scene.count, scene.sh_rest.shape[1]
+    extras = dict(scene.extras)
+    columns: list[tuple[str, np.ndarray]] = [(c, scene.means[:, i]) for i, c in enumerate(_POSITION)]
+    if all(c in extras for c in _NORMALS):
+        columns += [(c, extras.pop(c)) for c in _NORMALS]
+    columns += [(c, scene.sh_dc[:, i]) for i, c in enumerate(_DC)]
+    rest = scene.sh_rest.transpose(0, 2, 1).reshape(n, 3 * k)
+    columns += [(f"f_rest_{i}", rest[:, i]) for i in range(3 * k)]
+    columns += [("opacity", scene.opacity_logits)]
+    columns += [(c, scene.log_scales[:, i]) for i, c in enumerate(_SCALES)]
+    columns += [(c, scene.quats[:, i]) for i, c in enumerate(_ROTS)]
+    columns += list(extras.items())
+    dtype = [(name, np.float32 if name not in scene.extras else np.asarray(col).dtype)
+             for name, col in columns]
+    out = np.empty(n, dtype=dtype)
+    for name, col in columns:
+        out[name] = col
+    return out
+
+
+def write_ply(scene: Scene, path: str | os.PathLike) -> None:
+    """Write the scene as a binary little-endian INRIA .ply, atomically."""
+    element = plyfile.PlyElement.describe(ply_vertex_array(scene), "vertex")
+    with atomic_output(path) as tmp:
+        plyfile.PlyData([element], text=False, byte_order="<").write(str(tmp))

@@ -1,0 +1,193 @@
+"""Niantic .spz files: read versions 2-4, write version 3.
+
+Versions 2 and 3 are one gzip stream holding a 16-byte header and the attribute arrays;
+version 4 has a 32-byte header, a table of (compressed, uncompressed) sizes and one zstd
+stream per attribute (reading it needs the optional `zstandard` package). Attributes:
+positions as 24-bit fixed point, alphas, colours (f_dc = (c / 255 - 0.5) / 0.15) and
+log-scales (s / 16 - 10) as bytes, rotations (v2: x, y, z bytes; v3+: smallest three in 32
+bits), SH as bytes (c - 128) / 128. spz stores the RUB frame (x right, y up, z back); PLY
+scenes here are RDF, so y and z flip on the way in and out, together with the quaternion's
+y and z and the SH coefficients odd in y or z.
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from ghap_jax.io._common import (alpha_from_logit, atomic_output, check_count, fail,
+                                 logit_from_alpha)
+from ghap_jax.scene import Scene, as_numpy, sh_rest_count
+
+MAGIC = 0x5053474E  # "NGSP" little-endian
+COLOUR_SCALE = 0.15
+_SQRT1_2 = np.sqrt(0.5)
+# Sign of each real SH basis function (INRIA order, degrees 1-3) under y -> -y, z -> -z.
+_SH_FLIP = np.array([-1, -1, 1, -1, 1, 1, -1, 1, -1, 1, -1, -1, 1, -1, 1], np.float32)
+_FLIP = np.array([1.0, -1.0, -1.0], np.float32)
+
+
+def _flip_frame(means, quats, sh_rest):
+    """RUB <-> RDF (a half turn about x; its own inverse)."""
+    k = sh_rest.shape[1]
+    return (means * _FLIP, quats * np.array([1.0, 1.0, -1.0, -1.0], np.float32),
+            sh_rest * _SH_FLIP[:k, None])
+
+
+def _decode_quats_v3(raw: np.ndarray) -> np.ndarray:
+    """(n, 4) (w, x, y, z) from smallest-three uint32s (x, y, z, w component order)."""
+    comp = np.ascontiguousarray(raw).reshape(-1).view("<u4").astype(np.uint64)
+    largest = (comp >> 30).astype(np.int64)
+    xyzw = np.zeros((len(comp), 4))
+    for i in (3, 2, 1, 0):
+        take = largest != i
+        mag = (comp & 511).astype(np.float64) / 511.0 * _SQRT1_2
+        neg = ((comp >> 9) & 1) == 1
+        xyzw[take, i] = np.where(neg, -mag, mag)[take]
+        comp = np.where(take, comp >> 10, comp)
+    rest = np.sum(xyzw**2, 1)
+    xyzw[np.arange(len(comp)), largest] = np.sqrt(np.clip(1.0 - rest, 0.0, 1.0))
+    return xyzw[:, [3, 0, 1, 2]]
+
+
+def _encode_quats_v3(quats: np.ndarray) -> np.ndarray:
+    """Smallest-three uint32 (as 4 bytes each) of (n, 4) (w, x, y, z) quaternions."""
+    q = quats / np.linalg.norm(quats, axis=1, keepdims=True)
+    xyzw = q[:, [1, 2, 3, 0]].astype(np.float64)
+    largest = np.argmax(np.abs(xyzw), 1)
+    xyzw *= np.where(xyzw[np.arange(len(q)), largest] < 0, -1.0, 1.0)[:, None]
+    comp = np.zeros(len(q), np.uint64)
+    for i in range(4):
+        take = largest != i
+        mag = np.clip(np.round(np.abs(xyzw[:, i]) / _SQRT1_2 * 511.0), 0, 511).astype(np.uint64)
+        bits = (xyzw[:, i] < 0).astype(np.uint64)
+        comp = np.where(take, (comp << np.uint64(10)) | (bits << np.uint64(9)) | mag, comp)
+    comp |= largest.astype(np.uint64) << np.uint64(30)
+    return comp.astype("<u4").view(np.uint8).reshape(-1, 4)
+
+
+def _decode_fields(path: Path, n: int, degree: int, fractional_bits: int, version: int,
+                   fields: list[bytes]) -> Scene:
+    pos_b, alpha_b, colour_b, scale_b, rot_b = fields[:5]
+    k = sh_rest_count(degree)
+    sizes = [9 * n, n, 3 * n, 3 * n, (3 if version == 2 else 4) * n]
+    for name, got, want in zip(("positions", "alphas", "colours", "scales", "rotations"),
+                               fields, sizes):
+        if len(got) < want:
+            raise fail(path, f"spz {name} hold {len(got)} bytes, need {want} (truncated)")
+    p = np.frombuffer(pos_b[:9 * n], np.uint8).reshape(n, 3, 3).astype(np.int32)
+    fixed = p[..., 0] | (p[..., 1] << 8) | (p[..., 2] << 16)
+    fixed = np.where(fixed & 0x800000, fixed - (1 << 24), fixed)
+    means = (fixed / float(1 << fractional_bits)).astype(np.float32)
+    alpha = np.frombuffer(alpha_b[:n], np.uint8) / 255.0
+    colour = np.frombuffer(colour_b[:3 * n], np.uint8).reshape(n, 3)
+    sh_dc = ((colour / 255.0 - 0.5) / COLOUR_SCALE).astype(np.float32)
+    log_scales = (np.frombuffer(scale_b[:3 * n], np.uint8).reshape(n, 3) / 16.0 - 10.0)
+    if version == 2:
+        xyz = np.frombuffer(rot_b[:3 * n], np.uint8).reshape(n, 3) / 127.5 - 1.0
+        w = np.sqrt(np.clip(1.0 - np.sum(xyz**2, 1), 0.0, 1.0))
+        quats = np.concatenate([w[:, None], xyz], 1)
+    else:
+        quats = _decode_quats_v3(np.frombuffer(rot_b[:4 * n], np.uint8).reshape(n, 4).copy())
+    sh_rest = np.zeros((n, k, 3), np.float32)
+    if k:
+        sh_b = fields[5] if len(fields) > 5 else b""
+        if len(sh_b) < n * k * 3:
+            raise fail(path, f"spz SH hold {len(sh_b)} bytes, need {n * k * 3} (truncated)")
+        sh_rest = ((np.frombuffer(sh_b[:n * k * 3], np.uint8).reshape(n, k, 3) - 128.0)
+                   / 128.0).astype(np.float32)
+    means, quats, sh_rest = _flip_frame(means, quats.astype(np.float32), sh_rest)
+    return Scene(means, log_scales.astype(np.float32), quats, logit_from_alpha(alpha), sh_dc,
+                 sh_rest, {})
+
+
+def _check_header(path: Path, version: int, n: int, degree: int, payload: int) -> None:
+    if version not in (2, 3, 4):
+        raise fail(path, f"spz version {version} is not supported (2, 3 or 4)")
+    if degree > 3:
+        raise fail(path, f"spz SH degree {degree} is not 0-3")
+    per_point = 9 + 1 + 3 + 3 + (3 if version == 2 else 4) + 3 * sh_rest_count(degree)
+    check_count(path, n, per_point, payload)
+
+
+def read_spz(path: str | os.PathLike) -> Scene:
+    """Read a .spz file (versions 2-4) into the RDF frame of PLY scenes.
+
+    Raises:
+      SceneFormatError: not an spz, unsupported version, truncated streams, or a v4 file
+        without the `zstandard` package installed.
+    """
+    path = Path(path)
+    raw = path.read_bytes()
+    if raw[:2] == b"\x1f\x8b":
+        try:
+            data = gzip.decompress(raw)
+        except (OSError, EOFError, gzip.BadGzipFile) as err:
+            raise fail(path, f"corrupt gzip stream ({err})") from None
+        if len(data) < 16:
+            raise fail(path, "spz header is truncated")
+        magic, version, n, degree, bits, _flags, _ = struct.unpack("<IIIBBBB", data[:16])
+        if magic != MAGIC:
+            raise fail(path, "not an spz file (bad magic)")
+        _check_header(path, version, n, degree, 100 * len(data))
+        body, offsets, fields = data[16:], 0, []
+        rot = 3 if version == 2 else 4
+        for size in (9 * n, n, 3 * n, 3 * n, rot * n, 3 * sh_rest_count(degree) * n):
+            fields.append(body[offsets:offsets + size])
+            offsets += size
+        return _decode_fields(path, n, degree, bits, version, fields)
+    if len(raw) < 32 or struct.unpack("<I", raw[:4])[0] != MAGIC:
+        raise fail(path, "not an spz file (neither gzip nor NGSP magic)")
+    magic, version, n, degree, bits, _flags, streams, toc = struct.unpack("<IIIBBBBI", raw[:20])
+    # Compressed streams can beat 1 byte per splat; bound the count by a generous ratio.
+    _check_header(path, version, n, degree, 1000 * len(raw))
+    if version != 4 or not 5 <= streams <= 6 or toc + 16 * streams > len(raw):
+        raise fail(path, f"malformed spz v{version} header ({streams} streams at {toc})")
+    try:
+        import zstandard
+    except ImportError:
+        raise fail(path, "spz version 4 needs the 'zstandard' package "
+                         "(pip install 'ghap_jax[spz]')") from None
+    sizes = struct.unpack(f"<{2 * streams}Q", raw[toc:toc + 16 * streams])
+    offset, fields = toc + 16 * streams, []
+    for packed, unpacked in zip(sizes[0::2], sizes[1::2]):
+        if offset + packed > len(raw):
+            raise fail(path, "spz stream runs past the end of the file (truncated)")
+        try:
+            fields.append(zstandard.ZstdDecompressor().decompress(
+                raw[offset:offset + packed], max_output_size=unpacked))
+        except zstandard.ZstdError as err:
+            raise fail(path, f"corrupt zstd stream ({err})") from None
+        offset += packed
+    return _decode_fields(path, n, degree, bits, 4, fields)
+
+
+def encode_spz(scene: Scene) -> bytes:
+    """The scene as spz version 3 bytes (gzip), RUB frame, fixed point chosen to fit."""
+    scene = as_numpy(scene)
+    n, k = scene.count, scene.sh_rest.shape[1]
+    means, quats, sh_rest = _flip_frame(scene.means, scene.quats, scene.sh_rest)
+    extent = float(np.abs(means).max()) if n else 1.0
+    bits = int(np.clip(np.floor(22.0 - np.log2(max(extent, 1e-30))), 0, 20))
+    fixed = np.round(means.astype(np.float64) * (1 << bits)).astype(np.int64)
+    fixed = np.clip(fixed, -(1 << 23), (1 << 23) - 1) & 0xFFFFFF
+    pos = np.stack([(fixed >> s) & 0xFF for s in (0, 8, 16)], -1).astype(np.uint8)
+    alpha = np.clip(np.round(alpha_from_logit(scene.opacity_logits) * 255.0), 0, 255)
+    colour = np.clip(np.round((scene.sh_dc * COLOUR_SCALE + 0.5) * 255.0), 0, 255)
+    scales = np.clip(np.round((scene.log_scales + 10.0) * 16.0), 0, 255)
+    sh = np.clip(np.round(sh_rest * 128.0 + 128.0), 0, 255)
+    header = struct.pack("<IIIBBBB", MAGIC, 3, n, scene.sh_degree, bits, 0, 0)
+    body = b"".join(a.astype(np.uint8).tobytes() for a in
+                    (pos, alpha, colour, scales, _encode_quats_v3(quats), sh.reshape(n, k * 3)))
+    return gzip.compress(header + body, compresslevel=6)
+
+
+def write_spz(scene: Scene, path: str | os.PathLike) -> None:
+    """Write the scene as .spz version 3, atomically."""
+    data = encode_spz(scene)
+    with atomic_output(path) as tmp:
+        tmp.write_bytes(data)
