@@ -75,10 +75,14 @@ def _scene_summary(scene, path: Path) -> dict:
     }
 
 
-def _read(path: str):
-    from ghap_jax.io import read_scene
+def _read(path: str, on_invalid: str = "error"):
+    from ghap_jax.io import load_scene
 
-    return read_scene(path)
+    scene, dropped = load_scene(path, on_invalid=on_invalid)
+    if dropped:
+        print(f"ghap-jax: {path}: dropped {dropped:,} Gaussians with NaN/Inf or degenerate "
+              "values (--on-invalid drop)", file=sys.stderr)
+    return scene
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -93,8 +97,10 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def _check_output(inp: Path, out: Path, force: bool) -> None:
-    if out.suffix.lower() != ".ply":
-        raise UsageError(f"{out}: output must be a .ply file")
+    from ghap_jax.io import WRITERS
+
+    if out.suffix.lower() not in WRITERS:
+        raise UsageError(f"{out}: output must be one of {', '.join(WRITERS)}")
     if not out.parent.is_dir():
         raise UsageError(f"{out}: folder {out.parent} does not exist")
     if out.exists():
@@ -144,7 +150,7 @@ def cmd_reduce(args: argparse.Namespace) -> int:
     _check_output(inp, out, args.force)
     config = _reduce_config(args)
     t0 = time.perf_counter()
-    scene = _read(args.input)
+    scene = _read(args.input, args.on_invalid)
     t_read = time.perf_counter() - t0
     try:
         count = target_count(scene.count, args.ratio, args.count)
@@ -208,6 +214,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_convert(args: argparse.Namespace) -> int:
+    from ghap_jax.io import write_scene
+
+    inp, out = Path(args.input), Path(args.output)
+    _check_output(inp, out, args.force)
+    scene = _read(args.input, args.on_invalid)
+    write_scene(scene, out)
+    print(f"{inp} -> {out}: {scene.count:,} Gaussians, SH degree {scene.sh_degree}")
+    return EXIT_OK
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line and exit code 2, as documented
         raise UsageError(f"{self.prog}: {message}")
@@ -218,6 +235,12 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
     return value
+
+
+def _add_on_invalid(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--on-invalid", choices=["error", "drop"], default="error",
+                        help="Gaussians with NaN/Inf values or zero rotations: fail (default) "
+                             "or drop them and say how many")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -254,7 +277,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="reference: the released code's settings (depth 10, atol 1e-5)")
     red.add_argument("--force", action="store_true", help="replace an existing output")
     red.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_on_invalid(red)
     red.set_defaults(run=cmd_reduce)
+
+    conv = sub.add_parser("convert", help="convert between .ply, .splat and .spz")
+    conv.add_argument("input")
+    conv.add_argument("output", help="output file; the format follows its extension")
+    conv.add_argument("--force", action="store_true", help="replace an existing output")
+    _add_on_invalid(conv)
+    conv.set_defaults(run=cmd_convert)
 
     demo = sub.add_parser("demo", help="build a procedural scene, reduce it, write both")
     demo.add_argument("--out", default="ghap_demo", help="folder for full.ply, reduced.ply")

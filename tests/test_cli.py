@@ -119,3 +119,21 @@ def test_demo_small(tmp_path, capsys):
     assert "reduced to 2,000 Gaussians" in text
     assert read_scene(tmp_path / "reduced.ply").count == 2_000
     assert read_scene(tmp_path / "full.ply").count == 20_000
+
+
+@pytest.mark.parametrize("suffix", [".spz", ".splat", ".ply"])
+def test_convert(tmp_path, capsys, suffix):
+    out = tmp_path / f"sh3{suffix}"
+    assert run("convert", SH3, out) == 0
+    assert read_scene(out).count == 9080
+    assert run("convert", SH3, out) == 2  # exists: never overwritten without --force
+    assert "exists" in capsys.readouterr().err
+
+
+def test_on_invalid_drop(tmp_path, capsys):
+    src = tmp_path / "nan.ply"
+    _nan_ply(src)
+    assert run("reduce", src, tmp_path / "o.ply", "--count", 50) == 1
+    assert run("reduce", src, tmp_path / "o.ply", "--count", 50, "--on-invalid", "drop") == 0
+    assert "dropped 1 Gaussians" in capsys.readouterr().err
+    assert read_scene(tmp_path / "o.ply").count == 50

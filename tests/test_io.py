@@ -287,7 +287,7 @@ def test_lying_vertex_count_is_refused_before_reading(tmp_path, count):
 
 
 @pytest.mark.parametrize("data,message", [
-    (b"\x1f\x8b\x08\x00garbage", "corrupt gzip"),
+    (b"\x1f\x8b\x08\x00garbage", "gzip stream"),
     (b"NGSP" + b"\x00" * 40, "spz"),
     (b"hello world, not an spz file at all....", "not an spz file"),
 ])
@@ -295,4 +295,46 @@ def test_bad_spz(tmp_path, data, message):
     path = tmp_path / "bad.spz"
     path.write_bytes(data)
     with pytest.raises(SceneFormatError, match=message):
+        read_scene(path)
+
+
+# --- invalid Gaussians: refuse by default, drop on request ---
+
+def test_drop_invalid_gaussians(tmp_path):
+    from ghap_jax.io import load_scene
+
+    cols = _donut_columns()
+    cols["x"][3] = np.nan
+    cols["scale_0"][5] = -np.inf  # a zero scale
+    for k in ("rot_0", "rot_1", "rot_2", "rot_3"):
+        cols[k][8] = 0.0
+    cols["opacity"][9] = np.inf  # repaired, not dropped
+    path = tmp_path / "mixed.ply"
+    _write_vertices(path, cols)
+    with pytest.raises(SceneFormatError, match="--on-invalid drop"):
+        load_scene(path)
+    scene, dropped = load_scene(path, on_invalid="drop")
+    assert dropped == 3 and scene.count == 97
+    keep = [i for i in range(100) if i not in (3, 5, 8)]
+    np.testing.assert_array_equal(scene.means[:, 1], cols["y"][keep])
+    assert scene.opacity_logits[keep.index(9)] == OPACITY_LOGIT_LIMIT
+
+
+def test_all_invalid_is_an_error(tmp_path):
+    from ghap_jax.io import load_scene
+
+    cols = _donut_columns(5)
+    cols["z"][:] = np.nan
+    path = tmp_path / "allbad.ply"
+    _write_vertices(path, cols)
+    with pytest.raises(SceneFormatError, match="no valid Gaussians"):
+        load_scene(path, on_invalid="drop")
+
+
+def test_zero_scale_splat_is_invalid(tmp_path):
+    raw = bytearray(_encode_splat(load(DONUT)))
+    raw[12:16] = np.float32(0.0).tobytes()  # first splat, first scale
+    path = tmp_path / "zero.splat"
+    path.write_bytes(bytes(raw))
+    with pytest.raises(SceneFormatError, match="scales"):
         read_scene(path)

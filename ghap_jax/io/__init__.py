@@ -16,18 +16,26 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ghap_jax.io._common import SceneFormatError, atomic_output, fail
-from ghap_jax.io.ply import ply_vertex_array, read_ply, write_ply
-from ghap_jax.io.splat_format import read_splat, write_splat
-from ghap_jax.io.spz import read_spz, write_spz
+from ghap_jax.io._common import SceneFormatError, atomic_output, fail, validate
+from ghap_jax.io.ply import decode_ply, ply_vertex_array, write_ply
+from ghap_jax.io.splat_format import decode_splat, write_splat
+from ghap_jax.io.spz import decode_spz, write_spz
 from ghap_jax.scene import Scene
 
-READERS = {".ply": read_ply, ".splat": read_splat, ".spz": read_spz}
+DECODERS = {".ply": decode_ply, ".splat": decode_splat, ".spz": decode_spz}
 WRITERS = {".ply": write_ply, ".splat": write_splat, ".spz": write_spz}
 
 
-def read_scene(path: str | os.PathLike) -> Scene:
-    """Read a scene file, choosing the format by extension (.ply, .splat, .spz).
+def load_scene(path: str | os.PathLike, *, on_invalid: str = "error") -> tuple[Scene, int]:
+    """Read and validate a scene file, choosing the format by extension.
+
+    Args:
+      path: a .ply, .splat or .spz file.
+      on_invalid: "error" refuses a file with invalid Gaussians (NaN/Inf values, zero
+        scales or rotations); "drop" removes them. Infinite opacity logits are clamped.
+
+    Returns:
+      (the scene with NumPy leaves, number of Gaussians dropped).
 
     Raises:
       SceneFormatError: missing file, unknown extension, or invalid content.
@@ -35,11 +43,31 @@ def read_scene(path: str | os.PathLike) -> Scene:
     path = Path(path)
     if not path.is_file():
         raise fail(path, "no such file")
-    reader = READERS.get(path.suffix.lower())
-    if reader is None:
+    decoder = DECODERS.get(path.suffix.lower())
+    if decoder is None:
         raise fail(path, f"unknown scene format '{path.suffix}' (expected "
-                         f"{', '.join(READERS)})")
-    return reader(path)
+                         f"{', '.join(DECODERS)})")
+    return validate(path, decoder(path), on_invalid)
+
+
+def read_scene(path: str | os.PathLike) -> Scene:
+    """Read a scene file (.ply, .splat, .spz), refusing invalid Gaussians (see `load_scene`)."""
+    return load_scene(path)[0]
+
+
+def read_ply(path: str | os.PathLike) -> Scene:
+    """Read and validate an INRIA or PlayCanvas compressed .ply."""
+    return validate(Path(path), decode_ply(path))[0]
+
+
+def read_splat(path: str | os.PathLike) -> Scene:
+    """Read and validate a .splat file."""
+    return validate(Path(path), decode_splat(path))[0]
+
+
+def read_spz(path: str | os.PathLike) -> Scene:
+    """Read and validate a .spz file (versions 2-4)."""
+    return validate(Path(path), decode_spz(path))[0]
 
 
 def write_scene(scene: Scene, path: str | os.PathLike) -> None:
@@ -51,6 +79,6 @@ def write_scene(scene: Scene, path: str | os.PathLike) -> None:
     writer(scene, path)
 
 
-__all__ = ["READERS", "WRITERS", "SceneFormatError", "atomic_output", "ply_vertex_array",
-           "read_ply", "read_scene", "read_splat", "read_spz", "write_ply", "write_scene",
-           "write_splat", "write_spz"]
+__all__ = ["DECODERS", "WRITERS", "SceneFormatError", "atomic_output", "load_scene",
+           "ply_vertex_array", "read_ply", "read_scene", "read_splat", "read_spz", "write_ply",
+           "write_scene", "write_splat", "write_spz"]

@@ -10,7 +10,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ghap_jax.scene import OPACITY_LOGIT_LIMIT
+from ghap_jax.scene import OPACITY_LOGIT_LIMIT, Scene, take
 
 
 class SceneFormatError(ValueError):
@@ -29,6 +29,53 @@ def check_finite(path: Path, **arrays: np.ndarray) -> None:
         if bad.any():
             raise fail(path, f"{int(bad.sum())} Gaussians with NaN or infinite {label} "
                              f"(first at index {int(np.argmax(bad))})")
+
+
+def _bad_rows(arr: np.ndarray) -> np.ndarray:
+    return ~np.isfinite(np.asarray(arr)).reshape(len(arr), -1).all(axis=1)
+
+
+def validate(path: Path, scene: Scene, on_invalid: str = "error") -> tuple[Scene, int]:
+    """Check every Gaussian of a freshly decoded scene; repair or refuse what is wrong.
+
+    Opacity logits of +-inf (other tools write them for alpha 1 and 0) are clamped to
+    +-OPACITY_LOGIT_LIMIT. A Gaussian with a NaN or infinite mean, log-scale (a zero
+    scale), rotation or colour, a NaN opacity, or a zero-norm rotation is invalid.
+
+    Args:
+      path: the file, for messages.
+      scene: the decoded scene (NumPy leaves).
+      on_invalid: "error" raises naming the first problem; "drop" removes invalid
+        Gaussians.
+
+    Returns:
+      (the scene, number of Gaussians dropped).
+    """
+    if on_invalid not in ("error", "drop"):
+        raise ValueError(f"on_invalid must be 'error' or 'drop', got {on_invalid!r}")
+    logits = np.asarray(scene.opacity_logits, np.float32)
+    logits = np.where(np.isinf(logits), np.sign(logits) * OPACITY_LOGIT_LIMIT, logits)
+    scene = scene.replace(opacity_logits=logits.astype(np.float32))
+    checks = [("NaN or infinite means", _bad_rows(scene.means)),
+              ("NaN or infinite scales", _bad_rows(scene.log_scales)),
+              ("NaN or infinite rotations", _bad_rows(scene.quats)),
+              ("NaN or infinite f_dc", _bad_rows(scene.sh_dc)),
+              ("NaN or infinite f_rest", _bad_rows(scene.sh_rest)),
+              ("NaN opacity", np.isnan(logits))]
+    finite_quats = np.where(np.isfinite(scene.quats), scene.quats, 1.0)
+    checks.append(("rotations with zero norm", ~(np.linalg.norm(finite_quats, axis=1) > 0)))
+    bad = np.zeros(scene.count, bool)
+    for label, rows in checks:
+        if on_invalid == "error" and rows.any():
+            raise fail(path, f"{int(rows.sum())} Gaussians with {label} "
+                             f"(first at index {int(np.argmax(rows))}; --on-invalid drop "
+                             "removes them)")
+        bad |= rows
+    if not bad.any():
+        return scene, 0
+    if bad.all():
+        raise fail(path, "no valid Gaussians left after dropping invalid ones")
+    return take(scene, np.flatnonzero(~bad)), int(bad.sum())
 
 
 def logit_from_alpha(alpha: np.ndarray) -> np.ndarray:

@@ -14,8 +14,8 @@ from typing import NamedTuple
 import numpy as np
 import plyfile
 
-from ghap_jax.io._common import atomic_output, check_count, check_finite, fail
-from ghap_jax.scene import OPACITY_LOGIT_LIMIT, Scene, as_numpy, sh_degree_of
+from ghap_jax.io._common import atomic_output, check_count, fail
+from ghap_jax.scene import Scene, as_numpy, sh_degree_of
 
 _POSITION = ("x", "y", "z")
 _NORMALS = ("nx", "ny", "nz")
@@ -117,7 +117,7 @@ def _f_rest_names(names: list[str]) -> list[str]:
 
 
 def scene_from_vertices(path: Path, data: np.ndarray) -> Scene:
-    """A Scene from an INRIA-layout structured vertex array, validated."""
+    """A Scene from an INRIA-layout structured vertex array (layout checked, values not)."""
     names = list(data.dtype.names or ())
     missing = [n for n in _REQUIRED if n not in names]
     if missing:
@@ -143,23 +143,17 @@ def scene_from_vertices(path: Path, data: np.ndarray) -> Scene:
     # Files store f_rest channel-major: all red coefficients, then green, then blue.
     sh_rest = np.ascontiguousarray(rest.reshape(n, 3, per_channel).transpose(0, 2, 1))
     opacity = np.asarray(data["opacity"], dtype=np.float32)
-    check_finite(path, means=means, scales=log_scales, rotations=quats, f_dc=sh_dc,
-                 f_rest=sh_rest)
-    if np.isnan(opacity).any():
-        raise fail(path, f"{int(np.isnan(opacity).sum())} NaN opacity values")
-    opacity = np.where(np.isinf(opacity), np.sign(opacity) * OPACITY_LOGIT_LIMIT, opacity)
-    if not np.all(np.linalg.norm(quats, axis=1) > 0):
-        raise fail(path, "rotations with zero norm")
     used = set(_REQUIRED) | set(rest_names)
     extras = {c: np.ascontiguousarray(data[c]) for c in names if c not in used}
-    return Scene(means, log_scales, quats, opacity.astype(np.float32), sh_dc, sh_rest, extras)
+    return Scene(means, log_scales, quats, opacity, sh_dc, sh_rest, extras)
 
 
-def read_ply(path: str | os.PathLike) -> Scene:
-    """Read a 3DGS .ply: the INRIA layout, or a PlayCanvas compressed PLY.
+def decode_ply(path: str | os.PathLike) -> Scene:
+    """Decode a 3DGS .ply: the INRIA layout, or a PlayCanvas compressed PLY.
 
     Vertex properties other than the 3DGS ones (normals included) are kept in
     `Scene.extras` with their file dtype, so a write -> read round trip is bit-exact.
+    Values are not validated here (see `ghap_jax.io.load_scene`).
 
     Raises:
       SceneFormatError: naming the file and the problem.

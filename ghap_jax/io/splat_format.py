@@ -12,20 +12,19 @@ from pathlib import Path
 
 import numpy as np
 
-from ghap_jax.io._common import (alpha_from_logit, atomic_output, check_finite, fail,
-                                 logit_from_alpha)
+from ghap_jax.io._common import alpha_from_logit, atomic_output, fail, logit_from_alpha
 from ghap_jax.scene import SH_C0, Scene, as_numpy
 
 RECORD_BYTES = 32
 _RECORD = np.dtype([("pos", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4), ("rot", "u1", 4)])
 
 
-def read_splat(path: str | os.PathLike) -> Scene:
-    """Read a .splat file. Alpha 0 and 255 map to the clamped logit limit.
+def decode_splat(path: str | os.PathLike) -> Scene:
+    """Decode a .splat file. Alpha 0 and 255 map to the clamped logit limit; a
+    non-positive scale decodes to a NaN/-inf log-scale (invalid, see `load_scene`).
 
     Raises:
-      SceneFormatError: empty or truncated file, NaN/Inf values, non-positive scales,
-        zero rotations.
+      SceneFormatError: empty or truncated file.
     """
     path = Path(path)
     raw = path.read_bytes()
@@ -36,16 +35,12 @@ def read_splat(path: str | os.PathLike) -> Scene:
                          "(truncated or not a .splat)")
     rec = np.frombuffer(raw, dtype=_RECORD)
     means = rec["pos"].astype(np.float32)
-    scales = rec["scale"].astype(np.float32)
-    check_finite(path, means=means, scales=scales)
-    if not np.all(scales > 0):
-        raise fail(path, f"{int((scales <= 0).any(axis=1).sum())} splats with non-positive scale")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_scales = np.log(rec["scale"].astype(np.float32))
     quats = (rec["rot"].astype(np.float32) - 128.0) / 128.0
-    if not np.all(np.linalg.norm(quats, axis=1) > 0):
-        raise fail(path, "rotations with zero norm")
     rgba = rec["rgba"].astype(np.float32) / 255.0
     sh_dc = ((rgba[:, :3] - 0.5) / SH_C0).astype(np.float32)
-    return Scene(means, np.log(scales), quats, logit_from_alpha(rgba[:, 3]), sh_dc,
+    return Scene(means, log_scales, quats, logit_from_alpha(rgba[:, 3]), sh_dc,
                  np.zeros((len(rec), 0, 3), np.float32), {})
 
 

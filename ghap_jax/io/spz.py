@@ -15,6 +15,7 @@ from __future__ import annotations
 import gzip
 import os
 import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -105,6 +106,21 @@ def _decode_fields(path: Path, n: int, degree: int, fractional_bits: int, versio
                  sh_rest, {})
 
 
+def _gunzip(path: Path, raw: bytes) -> bytes:
+    """Decompress with a size cap, so a crafted stream cannot exhaust memory."""
+    cap = 200 * len(raw) + (1 << 24)
+    try:
+        stream = zlib.decompressobj(wbits=31)
+        data = stream.decompress(raw, cap)
+    except zlib.error as err:
+        raise fail(path, f"corrupt gzip stream ({err})") from None
+    if stream.unconsumed_tail:
+        raise fail(path, f"gzip stream expands beyond {cap:,} bytes (not a plausible spz)")
+    if not stream.eof:
+        raise fail(path, "gzip stream is truncated")
+    return data
+
+
 def _check_header(path: Path, version: int, n: int, degree: int, payload: int) -> None:
     if version not in (2, 3, 4):
         raise fail(path, f"spz version {version} is not supported (2, 3 or 4)")
@@ -114,8 +130,8 @@ def _check_header(path: Path, version: int, n: int, degree: int, payload: int) -
     check_count(path, n, per_point, payload)
 
 
-def read_spz(path: str | os.PathLike) -> Scene:
-    """Read a .spz file (versions 2-4) into the RDF frame of PLY scenes.
+def decode_spz(path: str | os.PathLike) -> Scene:
+    """Decode a .spz file (versions 2-4) into the RDF frame of PLY scenes.
 
     Raises:
       SceneFormatError: not an spz, unsupported version, truncated streams, or a v4 file
@@ -124,16 +140,13 @@ def read_spz(path: str | os.PathLike) -> Scene:
     path = Path(path)
     raw = path.read_bytes()
     if raw[:2] == b"\x1f\x8b":
-        try:
-            data = gzip.decompress(raw)
-        except (OSError, EOFError, gzip.BadGzipFile) as err:
-            raise fail(path, f"corrupt gzip stream ({err})") from None
+        data = _gunzip(path, raw)
         if len(data) < 16:
             raise fail(path, "spz header is truncated")
         magic, version, n, degree, bits, _flags, _ = struct.unpack("<IIIBBBB", data[:16])
         if magic != MAGIC:
             raise fail(path, "not an spz file (bad magic)")
-        _check_header(path, version, n, degree, 100 * len(data))
+        _check_header(path, version, n, degree, len(data) - 16)
         body, offsets, fields = data[16:], 0, []
         rot = 3 if version == 2 else 4
         for size in (9 * n, n, 3 * n, 3 * n, rot * n, 3 * sh_rest_count(degree) * n):
