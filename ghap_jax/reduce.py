@@ -15,6 +15,7 @@ from typing import Callable, Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import gmr, partition
 from ghap_jax.scene import (OPACITY_LOGIT_LIMIT, Scene, covariances, opacities,
@@ -42,6 +43,8 @@ class ReduceConfig:
         (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
         1e-7 of the largest eigenvalue always applies.
       min_weight: floor on clustering weights so fully transparent Gaussians still count.
+      shard: split each batch of blocks over all local devices (GPUs, or CPU devices made
+        with XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
 
     gmr: gmr.GMRConfig = gmr.GMRConfig()
@@ -53,6 +56,7 @@ class ReduceConfig:
     first_pass_iters: int = 12
     min_variance: float = 0.0
     min_weight: float = 1e-6
+    shard: bool = True
 
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
@@ -228,6 +232,30 @@ def _concat(parts):
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
+class _Placement(NamedTuple):
+    """Where batches of blocks live: split over all local devices, or on the default one."""
+
+    blocks: NamedSharding | None
+    replicated: NamedSharding | None
+    devices: int
+
+    def put(self, tree, replicated: bool = False):
+        sharding = self.replicated if replicated else self.blocks
+        return tree if sharding is None else jax.device_put(tree, sharding)
+
+    def round_up(self, size: int) -> int:
+        return -(-size // self.devices) * self.devices
+
+
+def _placement(shard: bool) -> _Placement:
+    devices = jax.local_devices()
+    if not shard or len(devices) == 1:
+        return _Placement(None, None, 1)
+    mesh = Mesh(np.asarray(devices), ("blocks",))
+    return _Placement(NamedSharding(mesh, PartitionSpec("blocks")),
+                      NamedSharding(mesh, PartitionSpec()), len(devices))
+
+
 def _solve(means, covs, weights, blocks: partition.Blocks, quotas: np.ndarray, keys,
            m: int, config: ReduceConfig, progress) -> gmr.BlockResult:
     """All blocks in two passes, so a few slow blocks don't hold up a whole batch.
@@ -235,18 +263,23 @@ def _solve(means, covs, weights, blocks: partition.Blocks, quotas: np.ndarray, k
     Pass 1 runs every block for at most `config.first_pass_iters` rounds, in batches.
     Pass 2 gathers the blocks still unconverged (usually a few percent) and runs them to
     the end, in a batch padded to a power of two so its compilation is reused. Resuming
-    from the saved loop state gives the same result as one uninterrupted run.
+    from the saved loop state gives the same result as one uninterrupted run. With
+    `config.shard` and several local devices, every batch is split over a 1-D mesh of
+    them along the block axis (blocks are independent, so results are identical).
     """
+    place = _placement(config.shard)
+    means, covs, weights = place.put((means, covs, weights), replicated=True)
     num_blocks = quotas.shape[0]
-    batch = min(config.batch_size, num_blocks)
+    batch = place.round_up(min(config.batch_size, num_blocks))
     pad = (-num_blocks) % batch
     rows = np.concatenate([np.arange(num_blocks), np.zeros(pad, np.int64)])
     quotas_j = jnp.asarray(quotas, jnp.int32)
     states = []
     for start in range(0, num_blocks + pad, batch):
         sel = rows[start:start + batch]
-        states.append(_start_batch(means, covs, weights, _take_blocks(blocks, sel),
-                                   quotas_j[sel], keys[sel], m, config.gmr,
+        states.append(_start_batch(means, covs, weights,
+                                   *place.put((_take_blocks(blocks, sel), quotas_j[sel],
+                                               keys[sel])), m, config.gmr,
                                    config.first_pass_iters))
         if progress is not None:
             jax.block_until_ready(states[-1].done)
@@ -256,17 +289,19 @@ def _solve(means, covs, weights, blocks: partition.Blocks, quotas: np.ndarray, k
                           (np.asarray(state.iterations) < config.gmr.max_iters))
     for start in range(0, todo.size, batch):
         sel = todo[start:start + batch]
-        size = min(batch, 1 << max(int(sel.size - 1).bit_length(), 3))
+        size = place.round_up(min(batch, 1 << max(int(sel.size - 1).bit_length(), 3)))
         padded = np.concatenate([sel, np.full(size - sel.size, sel[0])])
         sub = jax.tree_util.tree_map(lambda x: x[padded], state)
-        sub = _resume_batch(means, covs, weights, _take_blocks(blocks, padded),
-                            quotas_j[padded], sub, m, config.gmr)
+        sub = _resume_batch(means, covs, weights,
+                            *place.put((_take_blocks(blocks, padded), quotas_j[padded], sub)),
+                            m, config.gmr)
         state = jax.tree_util.tree_map(lambda x, y: x.at[sel].set(y[:sel.size]), state, sub)
     results = []
     for start in range(0, num_blocks + pad, batch):
         sel = rows[start:start + batch]
-        results.append(_finish_batch(means, covs, weights, _take_blocks(blocks, sel),
-                                     quotas_j[sel], jax.tree_util.tree_map(lambda x: x[sel], state),
+        sub = jax.tree_util.tree_map(lambda x: x[sel], state)
+        results.append(_finish_batch(means, covs, weights,
+                                     *place.put((_take_blocks(blocks, sel), quotas_j[sel], sub)),
                                      m, config.gmr))
     return jax.tree_util.tree_map(lambda x: x[:num_blocks], _concat(results))
 

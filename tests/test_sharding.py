@@ -1,0 +1,54 @@
+"""The block axis sharded over 4 CPU devices gives the same reduction as one device.
+
+Every discrete choice (cluster donors, rounds per block, output count) is identical; the
+float results agree to rounding only, because XLA compiles different batch shapes with
+different summation orders (the same holds for two batch sizes on one device).
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import DONUT
+
+SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+from ghap_jax.io import read_scene
+from ghap_jax.reduce import ReduceConfig, reduce
+from ghap_jax.gmr import GMRConfig
+assert jax.device_count() == 4, jax.devices()
+scene = read_scene(sys.argv[1])
+out = {}
+for cost in ("frobenius", "kl"):
+    runs = [reduce(scene, ratio=0.1, config=ReduceConfig(shard=shard, batch_size=30,
+                                                          gmr=GMRConfig(cost=cost)))
+            for shard in (True, False)]
+    (a, ia), (b, ib) = runs
+    out[cost] = dict(
+        donors=bool(np.array_equal(np.asarray(a.opacity_logits), np.asarray(b.opacity_logits))
+                    and np.array_equal(np.asarray(a.sh_dc), np.asarray(b.sh_dc))),
+        iterations=[ia.iterations_mean, ib.iterations_mean],
+        means=float(np.abs(np.asarray(a.means) - np.asarray(b.means)).max()),
+        log_scales=float(np.abs(np.asarray(a.log_scales) - np.asarray(b.log_scales)).max()),
+        objective=[ia.objective, ib.objective], count=a.count)
+print(json.dumps(out))
+"""
+
+
+def test_sharded_equals_single_device(tmp_path):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "JAX_PLATFORMS": "cpu"}
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(DONUT)], capture_output=True,
+                          text=True, timeout=600, env=env, cwd=root)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    for cost in ("frobenius", "kl"):
+        r = out[cost]
+        assert r["count"] == 4562 and r["donors"], r
+        assert r["iterations"][0] == r["iterations"][1], r
+        assert r["means"] < 1e-6 and r["log_scales"] < 1e-3, r  # the donut is 0.2 across
+        assert abs(r["objective"][0] - r["objective"][1]) <= 1e-6 * abs(r["objective"][1]), r
