@@ -19,6 +19,7 @@ import jax, numpy as np
 from ghap_jax.io import read_scene
 from ghap_jax.reduce import ReduceConfig, reduce
 from ghap_jax.gmr import GMRConfig
+from ghap_jax.scene import covariances
 assert jax.device_count() == 4, jax.devices()
 scene = read_scene(sys.argv[1])
 out = {}
@@ -32,7 +33,9 @@ for cost in ("frobenius", "kl"):
                     and np.array_equal(np.asarray(a.sh_dc), np.asarray(b.sh_dc))),
         iterations=[ia.iterations_mean, ib.iterations_mean],
         means=float(np.abs(np.asarray(a.means) - np.asarray(b.means)).max()),
-        log_scales=float(np.abs(np.asarray(a.log_scales) - np.asarray(b.log_scales)).max()),
+        # Covariances, not log-scales: a flat Gaussian's smallest axis is ill-conditioned.
+        covs=float(np.max(np.abs(np.asarray(covariances(a)) - np.asarray(covariances(b))) /
+                          np.abs(np.asarray(covariances(b))).max(axis=(1, 2), keepdims=True))),
         objective=[ia.objective, ib.objective], count=a.count)
 print(json.dumps(out))
 """
@@ -50,5 +53,5 @@ def test_sharded_equals_single_device(tmp_path):
         r = out[cost]
         assert r["count"] == 4562 and r["donors"], r
         assert r["iterations"][0] == r["iterations"][1], r
-        assert r["means"] < 1e-6 and r["log_scales"] < 1e-3, r  # the donut is 0.2 across
+        assert r["means"] < 1e-6 and r["covs"] < 1e-4, r  # the donut is 0.2 across
         assert abs(r["objective"][0] - r["objective"][1]) <= 1e-6 * abs(r["objective"][1]), r
