@@ -1,0 +1,693 @@
+"""A differentiable pure-JAX 3D Gaussian splatting renderer (ALGORITHM.md §6 conventions).
+
+Pipeline per camera:
+
+1. `project`: camera-space means, near-plane cull (z <= 0.2), EWA 2D covariance with the
+   1.3 tan(fov) clamp and the 0.3 px^2 dilation, conic, screen means, view-dependent SH colour
+   (degree <= 3), activated opacity, and a footprint: the axis-aligned box of the ellipse on
+   which opacity * exp(-sigma) = 1/255. Outside it every pixel has alpha < 1/255 and is skipped
+   by the compositing rule anyway, so the footprint is exact (never drops a contribution).
+2. `bin_tiles` (integer work, no gradients): Gaussians sorted by depth, every (Gaussian, 16x16
+   tile) intersection enumerated into a fixed-capacity buffer, stable-sorted by tile, and cut
+   into fixed-size chunks of one tile's depth-ordered list. Capacities are static
+   (`Capacity`); the needed sizes are returned so overflow is detected, never truncated
+   silently (`render` grows the capacity and renders again).
+3. `composite`: a `lax.scan` over batches of chunks. For each chunk every pixel of its tile is
+   evaluated against every Gaussian of the chunk as a dense block; the transmittance entering a
+   chunk is carried across the chunks of a tile (log-space sums), which gives front-to-back
+   compositing with alpha = min(0.99, opacity exp(-sigma)), the 1/255 skip and the 1e-4 stop
+   (a Gaussian is used iff the transmittance after it stays >= 1e-4; the pixel stops at the
+   first that would not) exactly as in the reference rasteriser. The scan body is
+   `jax.checkpoint`ed so the backward pass stores only the per-chunk Gaussian parameters.
+
+Entry points: `render` (Python-level; chooses and grows capacities), `render_jit` (pure and
+jittable, returns the needed capacities for the caller to check), and for fine-tuning with
+frozen geometry `prepare` + `render_prepared` (projection and binning done once per camera;
+the jitted step only recomputes colours and opacities, with fixed shapes, so it never
+recompiles).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ghap_jax.cameras import Camera
+from ghap_jax.scene import Scene, covariances_from
+
+Array = Any
+
+SH_C0 = 0.28209479177387814
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
+         0.5462742152960396)
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+
+TILE = 16
+PIXELS_PER_TILE = TILE * TILE
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_STOP = 1e-4
+LOG_T_STOP = math.log(T_STOP)
+
+
+class CapacityError(RuntimeError):
+    """A render needed more intersections or chunks than its static capacity allows."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Static renderer settings (hashable; pass to jitted functions as a static argument).
+
+    Attributes:
+      chunk_size: Gaussians of one tile's depth-ordered list composited as one dense block.
+      chunk_batch: chunks per `lax.scan` step (the work of one step is
+        chunk_batch x chunk_size x 256 pixel-Gaussian pairs).
+      sh_degree: use SH up to this degree (None: the scene's degree).
+      near: near-plane distance; Gaussians with camera z <= near are culled.
+      dilation: added to the diagonal of the 2D covariance (px^2).
+      footprint: "opacity": each Gaussian's footprint is where opacity exp(-sigma) >= 1/255
+        (exact for the given opacities); "max": as if opacity were 1 (3.33 sigma; bins stay
+        valid while opacities grow during fine-tuning).
+      return_depth: also composite camera z into `RenderOutput.depth`.
+      headroom: capacity chosen as needed x headroom (then rounded up) so nearby cameras
+        and small parameter changes reuse the same compiled shapes.
+      checkpoint: rematerialise each scan step in the backward pass (bounded memory).
+    """
+
+    chunk_size: int = 32
+    chunk_batch: int = 16
+    sh_degree: int | None = None
+    near: float = 0.2
+    dilation: float = 0.3
+    footprint: str = "opacity"
+    return_depth: bool = False
+    headroom: float = 1.2
+    checkpoint: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class Capacity:
+    """Static buffer sizes of one render: intersections (Gaussian, tile) and tile chunks."""
+
+    intersections: int
+    chunks: int
+
+
+class RenderOutput(NamedTuple):
+    """What `render` returns.
+
+    Attributes:
+      image: (H, W, 3) colour, background composited.
+      alpha: (H, W) accumulated opacity 1 - T.
+      depth: (H, W) accumulated depth sum_i w_i z_i (divide by alpha for the expected
+        depth), or None unless `RenderConfig.return_depth`.
+    """
+
+    image: jax.Array
+    alpha: jax.Array
+    depth: jax.Array | None = None
+
+
+class Projected(NamedTuple):
+    """Per-Gaussian screen-space quantities (all with leading axis n).
+
+    Attributes:
+      uv: (n, 2) screen means in pixels.
+      conic: (n, 3) inverse 2D covariance (A, B, C): sigma = (A dx^2 + C dy^2) / 2 + B dx dy.
+      depth: (n,) camera z.
+      opacity: (n,) sigmoid(opacity logit); 0 where culled.
+      rgb: (n, 3) view-dependent colour max(SH . basis + 0.5, 0).
+      extent: (n, 2) half-widths in pixels of the footprint box (see `RenderConfig.footprint`).
+      valid: (n,) bool, in front of the near plane with a non-degenerate 2D covariance.
+    """
+
+    uv: jax.Array
+    conic: jax.Array
+    depth: jax.Array
+    opacity: jax.Array
+    rgb: jax.Array
+    extent: jax.Array
+    valid: jax.Array
+
+
+class Bins(NamedTuple):
+    """Tile chunks of one camera (integer arrays, no gradients).
+
+    Attributes:
+      gids: (K, chunk_size) int32 Gaussian indices, front to back within a tile; -1 = empty.
+      tiles: (K,) int32 tile index of each chunk (row-major over the tile grid); the number of
+        tiles for unused chunks.
+      needed: (2,) int32 intersections and chunks this camera needs; compare with `Capacity`.
+    """
+
+    gids: jax.Array
+    tiles: jax.Array
+    needed: jax.Array
+
+
+# --------------------------------------------------------------------------- SH and projection
+
+def sh_to_rgb(sh_dc: Array, sh_rest: Array, dirs: Array, degree: int) -> jax.Array:
+    """View-dependent colour from SH coefficients (INRIA basis and sign pattern).
+
+    Args:
+      sh_dc: (n, 3) degree-0 coefficients.
+      sh_rest: (n, K, 3) higher coefficients, coefficient-major.
+      dirs: (n, 3) unit view directions (from the camera centre to the Gaussian).
+      degree: SH degree to evaluate (0-3, at most the degree of `sh_rest`).
+
+    Returns:
+      (n, 3) colours max(sum_k sh_k Y_k(dir) + 0.5, 0).
+    """
+    res = SH_C0 * sh_dc
+    if degree > 0:
+        sh = sh_rest
+        x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
+        res = res - SH_C1 * y * sh[:, 0] + SH_C1 * z * sh[:, 1] - SH_C1 * x * sh[:, 2]
+        if degree > 1:
+            xx, yy, zz = x * x, y * y, z * z
+            xy, yz, xz = x * y, y * z, x * z
+            res = (res + SH_C2[0] * xy * sh[:, 3] + SH_C2[1] * yz * sh[:, 4]
+                   + SH_C2[2] * (2.0 * zz - xx - yy) * sh[:, 5]
+                   + SH_C2[3] * xz * sh[:, 6] + SH_C2[4] * (xx - yy) * sh[:, 7])
+            if degree > 2:
+                res = (res + SH_C3[0] * y * (3.0 * xx - yy) * sh[:, 8]
+                       + SH_C3[1] * xy * z * sh[:, 9]
+                       + SH_C3[2] * y * (4.0 * zz - xx - yy) * sh[:, 10]
+                       + SH_C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[:, 11]
+                       + SH_C3[4] * x * (4.0 * zz - xx - yy) * sh[:, 12]
+                       + SH_C3[5] * z * (xx - yy) * sh[:, 13]
+                       + SH_C3[6] * x * (xx - 3.0 * yy) * sh[:, 14])
+    return jnp.maximum(res + 0.5, 0.0)
+
+
+def _sh_degree(scene: Scene, config: RenderConfig) -> int:
+    deg = scene.sh_degree
+    return deg if config.sh_degree is None else min(deg, config.sh_degree)
+
+
+def view_dirs(means: Array, camera: Camera) -> jax.Array:
+    """(n, 3) unit directions from the camera centre to each mean."""
+    d = jnp.asarray(means) - camera.centre
+    return d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+
+
+def project_geometry(means: Array, log_scales: Array, quats: Array, camera: Camera,
+                     config: RenderConfig = RenderConfig()) -> tuple[jax.Array, ...]:
+    """EWA projection of the Gaussians' geometry.
+
+    Returns:
+      (uv (n, 2), conic (n, 3), depth (n,), cov2 (n, 3) as (a, b, c), valid (n,) bool).
+    """
+    R = jnp.asarray(camera.R, jnp.float32)
+    t = jnp.asarray(camera.t, jnp.float32)
+    fx, fy, cx, cy = (jnp.asarray(v, jnp.float32) for v in (camera.fx, camera.fy, camera.cx,
+                                                              camera.cy))
+    p = jnp.asarray(means, jnp.float32) @ R.T + t
+    z = p[:, 2]
+    valid = z > config.near
+    zs = jnp.where(valid, z, 1.0)
+    lim_x = 1.3 * (camera.width / (2.0 * fx))
+    lim_y = 1.3 * (camera.height / (2.0 * fy))
+    tx = jnp.clip(p[:, 0] / zs, -lim_x, lim_x) * zs
+    ty = jnp.clip(p[:, 1] / zs, -lim_y, lim_y) * zs
+    zero = jnp.zeros_like(zs)
+    J = jnp.stack([jnp.stack([fx / zs, zero, -fx * tx / (zs * zs)], -1),
+                   jnp.stack([zero, fy / zs, -fy * ty / (zs * zs)], -1)], -2)  # (n, 2, 3)
+    M = J @ R  # (n, 2, 3)
+    cov3 = covariances_from(log_scales, quats)
+    cov2 = M @ cov3 @ jnp.swapaxes(M, -1, -2)
+    a = cov2[:, 0, 0] + config.dilation
+    b = cov2[:, 0, 1]
+    c = cov2[:, 1, 1] + config.dilation
+    det = a * c - b * b
+    valid = valid & (det > 0)
+    inv_det = 1.0 / jnp.where(valid, det, 1.0)
+    conic = jnp.stack([c * inv_det, -b * inv_det, a * inv_det], -1)
+    uv = jnp.stack([fx * p[:, 0] / zs + cx, fy * p[:, 1] / zs + cy], -1)
+    return uv, conic, z, jnp.stack([a, b, c], -1), valid
+
+
+def footprint_extent(cov2: Array, opacity: Array, config: RenderConfig) -> jax.Array:
+    """(n, 2) half-widths of the box around the ellipse opacity exp(-sigma) >= 1/255.
+
+    sigma <= s is the ellipse d^T Sigma^-1 d <= 2 s, whose bounding box has half-widths
+    sqrt(2 s a), sqrt(2 s c); s = log(255 opacity) (or log 255 for footprint "max").
+    A small relative and absolute margin keeps float round-off conservative.
+    """
+    if config.footprint == "max":
+        s = jnp.full_like(opacity, math.log(255.0))
+    elif config.footprint == "opacity":
+        s = jnp.log(jnp.maximum(opacity * 255.0, 1e-30))
+    else:
+        raise ValueError(f"unknown footprint {config.footprint!r}")
+    s = jnp.maximum(s, 0.0)
+    ext = jnp.sqrt(2.0 * s[:, None] * jnp.maximum(cov2[:, [0, 2]], 0.0))
+    return ext * (1.0 + 1e-4) + 1e-3
+
+
+def project(scene: Scene, camera: Camera, config: RenderConfig = RenderConfig()) -> Projected:
+    """Project a scene into a camera (differentiable w.r.t. every scene parameter).
+
+    Args:
+      scene: the scene (n Gaussians).
+      camera: one camera.
+      config: renderer settings.
+
+    Returns:
+      `Projected` with leading axis n.
+    """
+    uv, conic, depth, cov2, valid = project_geometry(scene.means, scene.log_scales, scene.quats,
+                                                     camera, config)
+    opacity = jax.nn.sigmoid(jnp.asarray(scene.opacity_logits, jnp.float32))
+    # Gaussians under 1/255 can never pass the skip: drop them from binning.
+    valid = valid & (opacity >= ALPHA_MIN)
+    opacity = jnp.where(valid, opacity, 0.0)
+    dirs = view_dirs(jnp.asarray(scene.means, jnp.float32), camera)
+    rgb = sh_to_rgb(jnp.asarray(scene.sh_dc, jnp.float32), jnp.asarray(scene.sh_rest, jnp.float32),
+                    dirs, _sh_degree(scene, config))
+    extent = footprint_extent(jax.lax.stop_gradient(cov2), jax.lax.stop_gradient(opacity), config)
+    return Projected(uv=uv, conic=conic, depth=depth, opacity=opacity, rgb=rgb, extent=extent,
+                     valid=valid)
+
+
+# --------------------------------------------------------------------------- binning
+
+def tile_grid(camera: Camera) -> tuple[int, int]:
+    """(tiles across, tiles down) of a camera's image."""
+    return -(-camera.width // TILE), -(-camera.height // TILE)
+
+
+def _tile_rects(uv: Array, extent: Array, valid: Array, width: int, height: int):
+    """Inclusive tile ranges (x0, x1, y0, y1) of each footprint and its tile count."""
+    big = 4.0 * (width + height) + 64.0
+    lo = jnp.clip(uv - extent - 0.5, -big, big)   # pixel i is inside iff lo <= i <= hi
+    hi = jnp.clip(uv + extent - 0.5, -big, big)
+    pmin = jnp.ceil(lo).astype(jnp.int32)
+    pmax = jnp.floor(hi).astype(jnp.int32)
+    inside = (valid & (pmax[:, 0] >= 0) & (pmax[:, 1] >= 0) & (pmin[:, 0] < width)
+              & (pmin[:, 1] < height) & (pmax[:, 0] >= pmin[:, 0]) & (pmax[:, 1] >= pmin[:, 1]))
+    x0 = jnp.clip(pmin[:, 0], 0, width - 1) // TILE
+    x1 = jnp.clip(pmax[:, 0], 0, width - 1) // TILE
+    y0 = jnp.clip(pmin[:, 1], 0, height - 1) // TILE
+    y1 = jnp.clip(pmax[:, 1], 0, height - 1) // TILE
+    count = jnp.where(inside, (x1 - x0 + 1) * (y1 - y0 + 1), 0)
+    return x0, x1, y0, y1, count
+
+
+def count_needed(proj: Projected, camera: Camera, config: RenderConfig = RenderConfig()
+                 ) -> jax.Array:
+    """(2,) int32 intersections and chunks a camera needs (cheap; no sorting)."""
+    x0, x1, y0, y1, count = _tile_rects(jax.lax.stop_gradient(proj.uv), proj.extent, proj.valid,
+                                    camera.width, camera.height)
+    ntx, nty = tile_grid(camera)
+    # Per-tile counts via a 2D difference array (exact, no enumeration).
+    diff = jnp.zeros((nty + 1, ntx + 1), jnp.int32)
+    on = (count > 0).astype(jnp.int32)
+    diff = diff.at[y0, x0].add(on).at[y0, x1 + 1].add(-on)
+    diff = diff.at[y1 + 1, x0].add(-on).at[y1 + 1, x1 + 1].add(on)
+    per_tile = jnp.cumsum(jnp.cumsum(diff, 0), 1)[:nty, :ntx]
+    chunks = jnp.sum((per_tile + config.chunk_size - 1) // config.chunk_size)
+    return jnp.stack([jnp.sum(count), chunks]).astype(jnp.int32)
+
+
+def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
+              config: RenderConfig = RenderConfig()) -> Bins:
+    """Sort (Gaussian, tile) intersections by tile then depth and cut them into chunks.
+
+    Args:
+      proj: projected Gaussians (gradients are stopped here).
+      camera: the camera (for the tile grid).
+      capacity: static buffer sizes.
+      config: renderer settings (chunk size).
+
+    Returns:
+      `Bins`; when `needed` exceeds `capacity` the chunks are incomplete and the caller must
+      grow the capacity (`render` does).
+    """
+    uv = jax.lax.stop_gradient(proj.uv)
+    depth = jax.lax.stop_gradient(proj.depth)
+    n = uv.shape[0]
+    M, K, C = capacity.intersections, capacity.chunks, config.chunk_size
+    ntx, nty = tile_grid(camera)
+    n_tiles = ntx * nty
+    x0, x1, y0, y1, count = _tile_rects(uv, proj.extent, proj.valid, camera.width, camera.height)
+    key = jnp.where(count > 0, depth, jnp.inf)
+    order = jnp.argsort(key, stable=True)
+    cnt_sorted = count[order]
+    ends = jnp.cumsum(cnt_sorted)
+    total = ends[-1]
+    slot = jnp.arange(M, dtype=jnp.int32)
+    rank = jnp.repeat(jnp.arange(n, dtype=jnp.int32), cnt_sorted, total_repeat_length=M)
+    rank = jnp.where(slot < total, rank, n - 1)
+    local = slot - (ends[rank] - cnt_sorted[rank])
+    g = order[rank]
+    w = x1[g] - x0[g] + 1
+    tile = (y0[g] + local // jnp.maximum(w, 1)) * ntx + x0[g] + local % jnp.maximum(w, 1)
+    tile = jnp.where(slot < total, tile, n_tiles).astype(jnp.int32)
+    tile_sorted, g_sorted = jax.lax.sort((tile, g.astype(jnp.int32)), num_keys=1, is_stable=True)
+    per_tile = jnp.zeros(n_tiles + 1, jnp.int32).at[tile_sorted].add(1)[:n_tiles]
+    tile_start = jnp.cumsum(per_tile) - per_tile
+    chunks_per_tile = (per_tile + C - 1) // C
+    chunk_ends = jnp.cumsum(chunks_per_tile)
+    n_chunks = chunk_ends[-1]
+    cslot = jnp.arange(K, dtype=jnp.int32)
+    ctile = jnp.repeat(jnp.arange(n_tiles, dtype=jnp.int32), chunks_per_tile,
+                       total_repeat_length=K)
+    ctile = jnp.where(cslot < n_chunks, ctile, 0)
+    local_chunk = cslot - (chunk_ends[ctile] - chunks_per_tile[ctile])
+    start = tile_start[ctile] + local_chunk * C
+    length = jnp.clip(per_tile[ctile] - local_chunk * C, 0, C)
+    length = jnp.where(cslot < n_chunks, length, 0)
+    j = jnp.arange(C, dtype=jnp.int32)
+    idx = jnp.clip(start[:, None] + j, 0, M - 1)
+    gids = jnp.where(j < length[:, None], g_sorted[idx], -1)
+    ctile = jnp.where(cslot < n_chunks, ctile, n_tiles)
+    needed = jnp.stack([total, n_chunks]).astype(jnp.int32)
+    return Bins(gids=gids, tiles=ctile, needed=needed)
+
+
+# --------------------------------------------------------------------------- compositing
+
+def _segment_carry_scan(same: Array, vals: Array, carry0: Array) -> jax.Array:
+    """Exclusive running sum over a batch that restarts where `same` is False.
+
+    Args:
+      same: (B,) bool, chunk b continues the tile of chunk b-1 (b = 0: of the carry).
+      vals: (B, P) per-chunk sums.
+      carry0: (P,) running sum entering the batch.
+
+    Returns:
+      (B, P) sum entering each chunk.
+    """
+    # inclusive segmented scan of x_b = vals_{b-1} (x_0 = carry0) with resets where not same.
+    shifted = jnp.concatenate([carry0[None], vals[:-1]], 0)
+    flags = ~same  # reset: the entering sum is 0
+
+    def op(a, b):
+        fa, va = a
+        fb, vb = b
+        return fa | fb, jnp.where(fb[:, None], vb, va + vb)
+
+    shifted = jnp.where(flags[:, None], 0.0, shifted)
+    _, out = jax.lax.associative_scan(op, (flags, shifted))
+    return out
+
+
+def _composite_step(carry, xs, *, ntx: int, n_feat: int):
+    """One scan step: a batch of B chunks, each a dense (C Gaussians x 256 pixels) block."""
+    run_log_t, last_tile = carry
+    tiles, params = xs  # (B,), (B, C, 6 + F)
+    u, v = params[..., 0:1], params[..., 1:2]
+    ca, cb, cc = params[..., 2:3], params[..., 3:4], params[..., 4:5]
+    op = params[..., 5:6]
+    feat = params[..., 6:6 + n_feat]  # (B, C, F)
+    p = jnp.arange(PIXELS_PER_TILE)
+    px = ((tiles % ntx) * TILE)[:, None] + (p % TILE)[None, :] + 0.5  # (B, P)
+    py = ((tiles // ntx) * TILE)[:, None] + (p // TILE)[None, :] + 0.5
+    dx = u - px[:, None, :].astype(jnp.float32)  # (B, C, P)
+    dy = v - py[:, None, :].astype(jnp.float32)
+    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+    alpha = jnp.minimum(ALPHA_MAX, op * jnp.exp(-sigma))
+    alpha = jnp.where((sigma >= 0.0) & (alpha >= ALPHA_MIN), alpha, 0.0)
+    log1m = jnp.log1p(-alpha)
+    csum = jnp.cumsum(log1m, axis=1)  # inclusive, (B, C, P)
+    same = tiles == jnp.concatenate([last_tile[None], tiles[:-1]])
+    log_t_in = _segment_carry_scan(same, csum[:, -1], run_log_t)  # (B, P)
+    log_t_after = log_t_in[:, None, :] + csum
+    keep = log_t_after >= LOG_T_STOP
+    weight = jnp.where(keep, alpha * jnp.exp(log_t_after - log1m), 0.0)  # alpha * T_before
+    color = jnp.einsum("bcp,bcf->bpf", weight, feat)
+    log_t_kept = jnp.sum(jnp.where(keep, log1m, 0.0), axis=1)  # (B, P)
+    new_carry = (log_t_in[-1] + csum[-1, -1], tiles[-1])
+    return new_carry, (color, log_t_kept)
+
+
+def composite(params: Array, bins: Bins, camera: Camera, background: Array,
+              config: RenderConfig = RenderConfig()) -> RenderOutput:
+    """Front-to-back compositing of binned Gaussians.
+
+    Args:
+      params: (n, 6 + F) per-Gaussian [u, v, A, B, C, opacity, features...]; features are
+        the 3 colour channels, then camera z when `config.return_depth`.
+      bins: tile chunks from `bin_tiles`.
+      camera: the camera (image size).
+      background: (3,) background colour.
+      config: renderer settings.
+
+    Returns:
+      `RenderOutput` of shape (H, W, ...).
+    """
+    K, C = bins.gids.shape
+    B = config.chunk_batch
+    if K % B:
+        raise ValueError(f"chunk capacity {K} is not a multiple of chunk_batch {B}")
+    n_feat = params.shape[1] - 6
+    ntx, nty = tile_grid(camera)
+    n_tiles = ntx * nty
+    safe = jnp.maximum(bins.gids, 0)
+    gathered = params[safe]  # (K, C, 6 + F)
+    gathered = gathered.at[..., 5].multiply((bins.gids >= 0).astype(params.dtype))
+    step = functools.partial(_composite_step, ntx=ntx, n_feat=n_feat)
+    body = jax.checkpoint(step) if config.checkpoint else step
+    xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 6 + n_feat))
+    carry0 = (jnp.zeros(PIXELS_PER_TILE, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
+    _, (color, log_t) = jax.lax.scan(body, carry0, xs)
+    color = color.reshape(K, PIXELS_PER_TILE, n_feat)
+    log_t = log_t.reshape(K, PIXELS_PER_TILE)
+    color = jax.ops.segment_sum(color, bins.tiles, n_tiles + 1)[:n_tiles]
+    log_t = jax.ops.segment_sum(log_t, bins.tiles, n_tiles + 1)[:n_tiles]
+    trans = jnp.exp(log_t)
+
+    def to_image(x):  # (n_tiles, P, ...) -> (H, W, ...)
+        x = x.reshape((nty, ntx, TILE, TILE) + x.shape[2:])
+        x = jnp.swapaxes(x, 1, 2).reshape((nty * TILE, ntx * TILE) + x.shape[4:])
+        return x[:camera.height, :camera.width]
+
+    bg = jnp.asarray(background, params.dtype).reshape(3)
+    image = to_image(color[..., :3] + trans[..., None] * bg)
+    alpha = to_image(1.0 - trans)
+    depth = to_image(color[..., 3]) if config.return_depth else None
+    return RenderOutput(image=image, alpha=alpha, depth=depth)
+
+
+def _features(proj: Projected, config: RenderConfig) -> jax.Array:
+    cols = [proj.uv, proj.conic, proj.opacity[:, None], proj.rgb]
+    if config.return_depth:
+        cols.append(proj.depth[:, None])
+    return jnp.concatenate(cols, axis=1)
+
+
+# --------------------------------------------------------------------------- capacities
+
+def _round_up(x: int, multiple: int) -> int:
+    return -(-int(x) // multiple) * multiple
+
+
+def _bucket(x: float, multiple: int) -> int:
+    """Round up to a coarse bucket (steps of 1/8 of the power of two below) for reuse."""
+    x = max(int(math.ceil(x)), 1)
+    step = max(1 << max(x.bit_length() - 4, 0), 1)
+    return _round_up(_round_up(x, step), multiple)
+
+
+def capacity_for(needed: Array, config: RenderConfig = RenderConfig()) -> Capacity:
+    """A `Capacity` for needed (intersections, chunks) with the configured headroom.
+
+    `needed` may be (2,) or (m, 2) (the maximum over cameras is taken).
+    """
+    needed = np.asarray(needed).reshape(-1, 2).max(axis=0)
+    isects = _bucket(max(int(needed[0]), 1) * config.headroom, 1024)
+    chunks = _bucket(max(int(needed[1]), 1) * config.headroom, config.chunk_batch)
+    return Capacity(intersections=isects, chunks=chunks)
+
+
+def _needed_impl(scene: Scene, camera: Camera, config: RenderConfig) -> jax.Array:
+    return count_needed(project(scene, camera, config), camera, config)
+
+
+_needed_jit = jax.jit(_needed_impl, static_argnums=2)
+
+
+def estimate_capacity(scene: Scene, cameras: Camera | Sequence[Camera],
+                      config: RenderConfig = RenderConfig()) -> Capacity:
+    """Capacity that fits `scene` in every one of `cameras` (with headroom).
+
+    Use it once before a loop over many cameras or optimisation steps so that every call
+    shares one compiled shape.
+    """
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    needed = [np.asarray(_needed_jit(scene, cam, config)) for cam in cams]
+    return capacity_for(np.stack(needed), config)
+
+
+def fits(needed: Array, capacity: Capacity) -> bool:
+    """Whether needed (intersections, chunks) fit in `capacity` (host-side check)."""
+    needed = np.asarray(needed).reshape(-1, 2).max(axis=0)
+    return bool(needed[0] <= capacity.intersections and needed[1] <= capacity.chunks)
+
+
+def check_capacity(needed: Array, capacity: Capacity) -> None:
+    """Raise `CapacityError` if needed (intersections, chunks) exceed `capacity`."""
+    if not fits(needed, capacity):
+        n = np.asarray(needed).reshape(-1, 2).max(axis=0)
+        raise CapacityError(
+            f"render needs {int(n[0])} intersections / {int(n[1])} chunks but the capacity is "
+            f"{capacity.intersections} / {capacity.chunks}; grow it with capacity_for(needed)")
+
+
+# --------------------------------------------------------------------------- entry points
+
+def render_jit(scene: Scene, camera: Camera, background: Array, capacity: Capacity,
+               config: RenderConfig = RenderConfig()) -> tuple[RenderOutput, jax.Array]:
+    """Render with fixed capacities; pure and jittable (capacity, config static).
+
+    Differentiable w.r.t. every scene parameter (the tile assignment itself is piecewise
+    constant). The caller must check the returned `needed` against `capacity`
+    (`check_capacity`) — when it does not fit, the image is missing contributions.
+
+    Args:
+      scene: the scene.
+      camera: one camera (vmap over a stacked camera works too).
+      background: (3,) background colour.
+      capacity: static buffer sizes.
+      config: renderer settings.
+
+    Returns:
+      (RenderOutput, needed (2,) int32).
+    """
+    proj = project(scene, camera, config)
+    bins = bin_tiles(proj, camera, capacity, config)
+    return composite(_features(proj, config), bins, camera, background, config), bins.needed
+
+
+_render_jit = jax.jit(render_jit, static_argnames=("capacity", "config"))
+
+
+def render(scene: Scene, camera: Camera, *, background: Array = (0.0, 0.0, 0.0),
+           config: RenderConfig = RenderConfig(), capacity: Capacity | None = None,
+           max_retries: int = 3) -> RenderOutput:
+    """Render one image; chooses the capacity when None and grows it on overflow.
+
+    Args:
+      scene: the scene (n Gaussians).
+      camera: the camera.
+      background: (3,) RGB background.
+      config: renderer settings.
+      capacity: static buffer sizes to reuse (e.g. from `estimate_capacity`); None: estimate.
+      max_retries: renders with a grown capacity before giving up with `CapacityError`.
+
+    Returns:
+      `RenderOutput` with image (H, W, 3), alpha (H, W) and optionally depth (H, W).
+    """
+    out, _ = render_with_capacity(scene, camera, background=background, config=config,
+                                  capacity=capacity, max_retries=max_retries)
+    return out
+
+
+def render_with_capacity(scene: Scene, camera: Camera, *, background: Array = (0.0, 0.0, 0.0),
+                         config: RenderConfig = RenderConfig(), capacity: Capacity | None = None,
+                         max_retries: int = 3) -> tuple[RenderOutput, Capacity]:
+    """`render` that also returns the capacity it used (pass it to the next call)."""
+    if capacity is None:
+        capacity = estimate_capacity(scene, camera, config)
+    bg = jnp.asarray(background, jnp.float32)
+    for _ in range(max_retries + 1):
+        out, needed = _render_jit(scene, camera, bg, capacity, config)
+        if fits(needed, capacity):
+            return out, capacity
+        capacity = capacity_for(np.maximum(np.asarray(needed),
+                                           [capacity.intersections, capacity.chunks]), config)
+    check_capacity(needed, capacity)
+    raise AssertionError("unreachable")
+
+
+# --------------------------------------------------------------------------- frozen geometry
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """Per-camera precomputation for rendering with frozen geometry (a pytree).
+
+    Attributes:
+      geometry: (n, 5) [u, v, A, B, C] screen means and conics.
+      depth: (n,) camera z.
+      valid: (n,) bool visible and non-degenerate.
+      dirs: (n, 3) unit view directions for SH.
+      bins: tile chunks.
+      camera: the camera.
+    """
+
+    geometry: jax.Array
+    depth: jax.Array
+    valid: jax.Array
+    dirs: jax.Array
+    bins: Bins
+    camera: Camera
+
+
+def _prepare_impl(scene: Scene, camera: Camera, capacity: Capacity, config: RenderConfig):
+    proj = project(scene, camera, config)
+    bins = bin_tiles(proj, camera, capacity, config)
+    geometry = jnp.concatenate([proj.uv, proj.conic], axis=1)
+    return Prepared(geometry=geometry, depth=proj.depth, valid=proj.valid,
+                    dirs=view_dirs(jnp.asarray(scene.means, jnp.float32), camera),
+                    bins=bins, camera=camera)
+
+
+_prepare_jit = jax.jit(_prepare_impl, static_argnames=("capacity", "config"))
+
+
+def prepare(scene: Scene, camera: Camera, *, config: RenderConfig = RenderConfig(),
+            capacity: Capacity | None = None, max_retries: int = 3) -> Prepared:
+    """Project and bin once per camera for fine-tuning colour and opacity (frozen geometry).
+
+    Use config.footprint="max" when opacities will grow during the fine-tune: the default
+    footprint is exact only for the opacities of `scene`. Reuse one `capacity` (e.g. from
+    `estimate_capacity` over all cameras) so every `Prepared` has the same shapes.
+    """
+    if capacity is None:
+        capacity = estimate_capacity(scene, camera, config)
+    for _ in range(max_retries + 1):
+        prep = _prepare_jit(scene, camera, capacity, config)
+        if fits(prep.bins.needed, capacity):
+            return prep
+        capacity = capacity_for(np.maximum(np.asarray(prep.bins.needed),
+                                           [capacity.intersections, capacity.chunks]), config)
+    check_capacity(prep.bins.needed, capacity)
+    raise AssertionError("unreachable")
+
+
+def render_prepared(prepared: Prepared, sh_dc: Array, sh_rest: Array, opacity_logits: Array,
+                    *, background: Array = (0.0, 0.0, 0.0),
+                    config: RenderConfig = RenderConfig()) -> RenderOutput:
+    """Render with precomputed geometry; differentiable w.r.t. SH and opacity logits.
+
+    Pure and jittable (config static); shapes depend only on the scene size and the
+    capacity used by `prepare`, so a training step compiles once.
+
+    Args:
+      prepared: from `prepare` (same scene geometry).
+      sh_dc: (n, 3), sh_rest: (n, K, 3), opacity_logits: (n,) appearance parameters.
+      background: (3,) RGB.
+      config: renderer settings (the same as for `prepare`).
+    """
+    degree = int(round(math.sqrt(sh_rest.shape[1] + 1))) - 1
+    if config.sh_degree is not None:
+        degree = min(degree, config.sh_degree)
+    rgb = sh_to_rgb(jnp.asarray(sh_dc, jnp.float32), jnp.asarray(sh_rest, jnp.float32),
+                    prepared.dirs, degree)
+    opacity = jax.nn.sigmoid(jnp.asarray(opacity_logits, jnp.float32))
+    opacity = jnp.where(prepared.valid, opacity, 0.0)
+    cols = [prepared.geometry, opacity[:, None], rgb]
+    if config.return_depth:
+        cols.append(prepared.depth[:, None])
+    return composite(jnp.concatenate(cols, 1), prepared.bins, prepared.camera, background, config)
