@@ -50,8 +50,6 @@ SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.092548
 SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
          -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
 
-TILE = 16
-PIXELS_PER_TILE = TILE * TILE
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_STOP = 1e-4
@@ -67,6 +65,9 @@ class RenderConfig:
     """Static renderer settings (hashable; pass to jitted functions as a static argument).
 
     Attributes:
+      tile_size: square tile side in pixels (binning granularity; the image does not depend
+        on it, only the speed: smaller tiles waste fewer pixel-Gaussian pairs on small
+        Gaussians but make more intersections to sort).
       chunk_size: Gaussians of one tile's depth-ordered list composited as one dense block.
       chunk_batch: chunks per `lax.scan` step (the work of one step is
         chunk_batch x chunk_size x 256 pixel-Gaussian pairs).
@@ -82,7 +83,8 @@ class RenderConfig:
       checkpoint: rematerialise each scan step in the backward pass (bounded memory).
     """
 
-    chunk_size: int = 32
+    tile_size: int = 8
+    chunk_size: int = 64
     chunk_batch: int = 16
     sh_degree: int | None = None
     near: float = 0.2
@@ -281,12 +283,12 @@ def project(scene: Scene, camera: Camera, config: RenderConfig = RenderConfig())
 
 # --------------------------------------------------------------------------- binning
 
-def tile_grid(camera: Camera) -> tuple[int, int]:
-    """(tiles across, tiles down) of a camera's image."""
-    return -(-camera.width // TILE), -(-camera.height // TILE)
+def tile_grid(camera: Camera, tile: int = 16) -> tuple[int, int]:
+    """(tiles across, tiles down) of a camera's image for square tiles of `tile` pixels."""
+    return -(-camera.width // tile), -(-camera.height // tile)
 
 
-def _tile_rects(uv: Array, extent: Array, valid: Array, width: int, height: int):
+def _tile_rects(uv: Array, extent: Array, valid: Array, width: int, height: int, tile: int):
     """Inclusive tile ranges (x0, x1, y0, y1) of each footprint and its tile count."""
     big = 4.0 * (width + height) + 64.0
     lo = jnp.clip(uv - extent - 0.5, -big, big)   # pixel i is inside iff lo <= i <= hi
@@ -295,10 +297,10 @@ def _tile_rects(uv: Array, extent: Array, valid: Array, width: int, height: int)
     pmax = jnp.floor(hi).astype(jnp.int32)
     inside = (valid & (pmax[:, 0] >= 0) & (pmax[:, 1] >= 0) & (pmin[:, 0] < width)
               & (pmin[:, 1] < height) & (pmax[:, 0] >= pmin[:, 0]) & (pmax[:, 1] >= pmin[:, 1]))
-    x0 = jnp.clip(pmin[:, 0], 0, width - 1) // TILE
-    x1 = jnp.clip(pmax[:, 0], 0, width - 1) // TILE
-    y0 = jnp.clip(pmin[:, 1], 0, height - 1) // TILE
-    y1 = jnp.clip(pmax[:, 1], 0, height - 1) // TILE
+    x0 = jnp.clip(pmin[:, 0], 0, width - 1) // tile
+    x1 = jnp.clip(pmax[:, 0], 0, width - 1) // tile
+    y0 = jnp.clip(pmin[:, 1], 0, height - 1) // tile
+    y1 = jnp.clip(pmax[:, 1], 0, height - 1) // tile
     count = jnp.where(inside, (x1 - x0 + 1) * (y1 - y0 + 1), 0)
     return x0, x1, y0, y1, count
 
@@ -307,8 +309,8 @@ def count_needed(proj: Projected, camera: Camera, config: RenderConfig = RenderC
                  ) -> jax.Array:
     """(2,) int32 intersections and chunks a camera needs (cheap; no sorting)."""
     x0, x1, y0, y1, count = _tile_rects(jax.lax.stop_gradient(proj.uv), proj.extent, proj.valid,
-                                    camera.width, camera.height)
-    ntx, nty = tile_grid(camera)
+                                    camera.width, camera.height, config.tile_size)
+    ntx, nty = tile_grid(camera, config.tile_size)
     # Per-tile counts via a 2D difference array (exact, no enumeration).
     diff = jnp.zeros((nty + 1, ntx + 1), jnp.int32)
     on = (count > 0).astype(jnp.int32)
@@ -337,9 +339,10 @@ def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
     depth = jax.lax.stop_gradient(proj.depth)
     n = uv.shape[0]
     M, K, C = capacity.intersections, capacity.chunks, config.chunk_size
-    ntx, nty = tile_grid(camera)
+    ntx, nty = tile_grid(camera, config.tile_size)
     n_tiles = ntx * nty
-    x0, x1, y0, y1, count = _tile_rects(uv, proj.extent, proj.valid, camera.width, camera.height)
+    x0, x1, y0, y1, count = _tile_rects(uv, proj.extent, proj.valid, camera.width, camera.height,
+                                        config.tile_size)
     key = jnp.where(count > 0, depth, jnp.inf)
     order = jnp.argsort(key, stable=True)
     cnt_sorted = count[order]
@@ -353,7 +356,17 @@ def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
     w = x1[g] - x0[g] + 1
     tile = (y0[g] + local // jnp.maximum(w, 1)) * ntx + x0[g] + local % jnp.maximum(w, 1)
     tile = jnp.where(slot < total, tile, n_tiles).astype(jnp.int32)
-    tile_sorted, g_sorted = jax.lax.sort((tile, g.astype(jnp.int32)), num_keys=1, is_stable=True)
+    rank_bits = max(int(n - 1).bit_length(), 1)
+    if (n_tiles + 1) << rank_bits <= 1 << 32:
+        # One single-operand sort of (tile, depth rank) packed in a uint32: much faster on
+        # CPU than a key-value sort, and the same order as a stable sort by tile.
+        packed = (tile.astype(jnp.uint32) << rank_bits) | rank.astype(jnp.uint32)
+        packed = jnp.sort(packed)
+        tile_sorted = (packed >> rank_bits).astype(jnp.int32)
+        g_sorted = order[(packed & ((1 << rank_bits) - 1)).astype(jnp.int32)].astype(jnp.int32)
+    else:
+        tile_sorted, g_sorted = jax.lax.sort((tile, g.astype(jnp.int32)), num_keys=1,
+                                             is_stable=True)
     per_tile = jnp.zeros(n_tiles + 1, jnp.int32).at[tile_sorted].add(1)[:n_tiles]
     tile_start = jnp.cumsum(per_tile) - per_tile
     chunks_per_tile = (per_tile + C - 1) // C
@@ -402,32 +415,44 @@ def _segment_carry_scan(same: Array, vals: Array, carry0: Array) -> jax.Array:
     return out
 
 
-def _composite_step(carry, xs, *, ntx: int, n_feat: int):
-    """One scan step: a batch of B chunks, each a dense (C Gaussians x 256 pixels) block."""
+def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
+    """One scan step: a batch of B chunks, each a dense (C Gaussians x 256 pixels) block.
+
+    Within a chunk the running product of (1 - alpha) is an unrolled chain of multiplies;
+    across chunks of one tile the transmittance is carried as a log (segmented scan).
+    """
     run_log_t, last_tile = carry
     tiles, params = xs  # (B,), (B, C, 6 + F)
+    C = params.shape[1]
     u, v = params[..., 0:1], params[..., 1:2]
     ca, cb, cc = params[..., 2:3], params[..., 3:4], params[..., 4:5]
     op = params[..., 5:6]
     feat = params[..., 6:6 + n_feat]  # (B, C, F)
-    p = jnp.arange(PIXELS_PER_TILE)
-    px = ((tiles % ntx) * TILE)[:, None] + (p % TILE)[None, :] + 0.5  # (B, P)
-    py = ((tiles // ntx) * TILE)[:, None] + (p // TILE)[None, :] + 0.5
-    dx = u - px[:, None, :].astype(jnp.float32)  # (B, C, P)
-    dy = v - py[:, None, :].astype(jnp.float32)
+    p = jnp.arange(tile * tile)
+    px = ((tiles % ntx) * tile)[:, None] + (p % tile)[None, :]  # (B, P)
+    py = ((tiles // ntx) * tile)[:, None] + (p // tile)[None, :]
+    dx = u - (px[:, None, :].astype(jnp.float32) + 0.5)  # (B, C, P)
+    dy = v - (py[:, None, :].astype(jnp.float32) + 0.5)
     sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
     alpha = jnp.minimum(ALPHA_MAX, op * jnp.exp(-sigma))
     alpha = jnp.where((sigma >= 0.0) & (alpha >= ALPHA_MIN), alpha, 0.0)
-    log1m = jnp.log1p(-alpha)
-    csum = jnp.cumsum(log1m, axis=1)  # inclusive, (B, C, P)
+    one_m = 1.0 - alpha
+    prods, run = [], None
+    for c in range(C):  # inclusive product of (1 - alpha) along the chunk
+        run = one_m[:, c] if run is None else run * one_m[:, c]
+        prods.append(run)
+    prod = jnp.stack(prods, axis=1)  # (B, C, P)
+    chunk_log = jnp.log(jnp.maximum(prod[:, -1], 1e-30))  # (B, P)
     same = tiles == jnp.concatenate([last_tile[None], tiles[:-1]])
-    log_t_in = _segment_carry_scan(same, csum[:, -1], run_log_t)  # (B, P)
-    log_t_after = log_t_in[:, None, :] + csum
-    keep = log_t_after >= LOG_T_STOP
-    weight = jnp.where(keep, alpha * jnp.exp(log_t_after - log1m), 0.0)  # alpha * T_before
-    color = jnp.einsum("bcp,bcf->bpf", weight, feat)
-    log_t_kept = jnp.sum(jnp.where(keep, log1m, 0.0), axis=1)  # (B, P)
-    new_carry = (log_t_in[-1] + csum[-1, -1], tiles[-1])
+    log_t_in = _segment_carry_scan(same, chunk_log, run_log_t)  # (B, P)
+    t_in = jnp.exp(log_t_in)[:, None, :]
+    keep = t_in * prod >= T_STOP  # the pixel stops at the first Gaussian failing this
+    prod_before = jnp.concatenate([jnp.ones_like(prod[:, :1]), prod[:, :-1]], axis=1)
+    weight = jnp.where(keep, alpha * (t_in * prod_before), 0.0)
+    color = jnp.stack([jnp.sum(weight * feat[..., f:f + 1], axis=1) for f in range(n_feat)], -1)
+    kept = jnp.min(jnp.where(keep, prod, 1.0), axis=1)  # product over the kept Gaussians
+    log_t_kept = jnp.log(jnp.maximum(kept, 1e-30))
+    new_carry = (log_t_in[-1] + chunk_log[-1], tiles[-1])
     return new_carry, (color, log_t_kept)
 
 
@@ -451,25 +476,27 @@ def composite(params: Array, bins: Bins, camera: Camera, background: Array,
     if K % B:
         raise ValueError(f"chunk capacity {K} is not a multiple of chunk_batch {B}")
     n_feat = params.shape[1] - 6
-    ntx, nty = tile_grid(camera)
+    tile = config.tile_size
+    n_pix = tile * tile
+    ntx, nty = tile_grid(camera, tile)
     n_tiles = ntx * nty
     safe = jnp.maximum(bins.gids, 0)
     gathered = params[safe]  # (K, C, 6 + F)
     gathered = gathered.at[..., 5].multiply((bins.gids >= 0).astype(params.dtype))
-    step = functools.partial(_composite_step, ntx=ntx, n_feat=n_feat)
+    step = functools.partial(_composite_step, ntx=ntx, n_feat=n_feat, tile=tile)
     body = jax.checkpoint(step) if config.checkpoint else step
     xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 6 + n_feat))
-    carry0 = (jnp.zeros(PIXELS_PER_TILE, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
+    carry0 = (jnp.zeros(n_pix, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
     _, (color, log_t) = jax.lax.scan(body, carry0, xs)
-    color = color.reshape(K, PIXELS_PER_TILE, n_feat)
-    log_t = log_t.reshape(K, PIXELS_PER_TILE)
+    color = color.reshape(K, n_pix, n_feat)
+    log_t = log_t.reshape(K, n_pix)
     color = jax.ops.segment_sum(color, bins.tiles, n_tiles + 1)[:n_tiles]
     log_t = jax.ops.segment_sum(log_t, bins.tiles, n_tiles + 1)[:n_tiles]
     trans = jnp.exp(log_t)
 
     def to_image(x):  # (n_tiles, P, ...) -> (H, W, ...)
-        x = x.reshape((nty, ntx, TILE, TILE) + x.shape[2:])
-        x = jnp.swapaxes(x, 1, 2).reshape((nty * TILE, ntx * TILE) + x.shape[4:])
+        x = x.reshape((nty, ntx, tile, tile) + x.shape[2:])
+        x = jnp.swapaxes(x, 1, 2).reshape((nty * tile, ntx * tile) + x.shape[4:])
         return x[:camera.height, :camera.width]
 
     bg = jnp.asarray(background, params.dtype).reshape(3)
