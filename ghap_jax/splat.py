@@ -627,14 +627,19 @@ def render_with_capacity(scene: Scene, camera: Camera, *, background: Array = (0
     if capacity is None:
         capacity = estimate_capacity(scene, camera, config)
     bg = jnp.asarray(background, jnp.float32)
-    for _ in range(max_retries + 1):
+    for attempt in range(max_retries + 1):
         out, needed = _render_jit(scene, camera, bg, capacity, config)
         if fits(needed, capacity):
             return out, capacity
-        capacity = capacity_for(np.maximum(np.asarray(needed),
-                                           [capacity.intersections, capacity.chunks]), config)
-    check_capacity(needed, capacity)
+        if attempt == max_retries:
+            check_capacity(needed, capacity)  # raises
+        capacity = _grown(capacity, needed, config)
     raise AssertionError("unreachable")
+
+
+def _grown(capacity: Capacity, needed: Array, config: RenderConfig) -> Capacity:
+    return capacity_for(np.maximum(np.asarray(needed).reshape(-1, 2).max(axis=0),
+                                   [capacity.intersections, capacity.chunks]), config)
 
 
 # --------------------------------------------------------------------------- frozen geometry
@@ -683,13 +688,13 @@ def prepare(scene: Scene, camera: Camera, *, config: RenderConfig = RenderConfig
     """
     if capacity is None:
         capacity = estimate_capacity(scene, camera, config)
-    for _ in range(max_retries + 1):
+    for attempt in range(max_retries + 1):
         prep = _prepare_jit(scene, camera, capacity, config)
         if fits(prep.bins.needed, capacity):
             return prep
-        capacity = capacity_for(np.maximum(np.asarray(prep.bins.needed),
-                                           [capacity.intersections, capacity.chunks]), config)
-    check_capacity(prep.bins.needed, capacity)
+        if attempt == max_retries:
+            check_capacity(prep.bins.needed, capacity)  # raises
+        capacity = _grown(capacity, prep.bins.needed, config)
     raise AssertionError("unreachable")
 
 

@@ -1,0 +1,399 @@
+"""The splatting renderer against an independent brute-force float64 reference, hand-checkable
+cases, finite-difference gradients, capacity overflow and compile reuse.
+
+Compilation dominates the cost on CPU, so test scenes are padded to shared sizes and share
+capacities: every group below compiles once.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ghap_jax import splat
+from ghap_jax.cameras import look_at, make_camera, orbit_cameras, stack_cameras
+from ghap_jax.scene import SH_C0, Scene
+
+try:
+    from tests._scenes import (BIKER, DONUT, SH3, load_ply_scene, psnr, reference_render,
+                               subsample)
+except ImportError:  # tests/ on sys.path instead of the repository root
+    from _scenes import BIKER, DONUT, SH3, load_ply_scene, psnr, reference_render, subsample
+
+CONFIG = splat.RenderConfig()
+
+
+def pad_scene(scene: Scene, n: int, k: int) -> Scene:
+    """Pad to n Gaussians (transparent, so culled) and K SH rest coefficients (zeros)."""
+    m = scene.count
+    f = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    rest = f(scene.sh_rest)
+    rest = np.concatenate([rest, np.zeros((m, k - rest.shape[1], 3), np.float32)], 1)
+    pad = n - m
+    return Scene(
+        means=np.concatenate([f(scene.means), np.zeros((pad, 3), np.float32)]),
+        log_scales=np.concatenate([f(scene.log_scales), np.full((pad, 3), -3.0, np.float32)]),
+        quats=np.concatenate([f(scene.quats), np.tile([[1, 0, 0, 0]], (pad, 1)).astype(np.float32)]),
+        opacity_logits=np.concatenate([f(scene.opacity_logits), np.full(pad, -30.0, np.float32)]),
+        sh_dc=np.concatenate([f(scene.sh_dc), np.zeros((pad, 3), np.float32)]),
+        sh_rest=np.concatenate([rest, np.zeros((pad, k, 3), np.float32)]))
+
+
+# --------------------------------------------------------------------------- real scenes
+
+REAL_N, REAL_W, REAL_H = 12000, 40, 32
+BG = (0.1, 0.2, 0.3)
+
+
+@pytest.fixture(scope="module")
+def real_cases():
+    """name -> (original scene, padded scene, cameras); one shared capacity."""
+    scenes = {"biker": subsample(load_ply_scene(BIKER), REAL_N, seed=1),
+              "donut": subsample(load_ply_scene(DONUT), REAL_N, seed=2),
+              "sh3": load_ply_scene(SH3)}
+    cases = {}
+    for i, (name, sc) in enumerate(scenes.items()):
+        cams = orbit_cameras(sc, 2, REAL_W, REAL_H, seed=10 + i)
+        cases[name] = (sc, pad_scene(sc, REAL_N, 15), list(cams))
+    cap = splat.estimate_capacity(cases["biker"][1], cases["biker"][2], CONFIG)
+    for _, padded, cams in cases.values():
+        cap = splat.capacity_for(np.maximum(
+            [cap.intersections, cap.chunks],
+            np.asarray(splat._needed_jit(padded, cams[0], CONFIG)) * CONFIG.headroom), CONFIG)
+    return cases, cap
+
+
+@pytest.mark.parametrize("name", ["biker", "donut", "sh3"])
+def test_matches_brute_force_reference(real_cases, name):
+    cases, cap = real_cases
+    scene, padded, cams = cases[name]
+    assert scene.sh_degree == (3 if name == "sh3" else 0)
+    scores, alphas = [], []
+    for cam in cams:
+        out, used = splat.render_with_capacity(padded, cam, background=BG, capacity=cap)
+        assert used == cap
+        ref, ref_alpha = reference_render(scene, cam, BG)
+        assert out.image.shape == (REAL_H, REAL_W, 3) and out.alpha.shape == (REAL_H, REAL_W)
+        scores.append(psnr(out.image, ref))
+        alphas.append(psnr(out.alpha, ref_alpha))
+        assert float(np.mean(ref_alpha)) > 0.1  # the object is in view
+    assert np.mean(scores) >= 45.0, scores
+    assert np.mean(alphas) >= 45.0, alphas
+
+
+@pytest.mark.slow
+def test_full_biker_matches_reference():
+    scene = load_ply_scene(BIKER)
+    cam = orbit_cameras(scene, 1, 24, 24, seed=5)[0]
+    out = splat.render(scene, cam, background=BG)
+    ref, _ = reference_render(scene, cam, BG)
+    assert psnr(out.image, ref) >= 45.0
+
+
+# --------------------------------------------------------------------------- hand-checkable cases
+
+HAND_N, HAND_W = 4, 32
+HAND_CAP = splat.Capacity(intersections=4096, chunks=64)
+
+
+def hand_scene(means, scales, opacities, dc, rest=None) -> Scene:
+    m = len(means)
+    logit = lambda o: np.log(o) - np.log1p(-o)  # noqa: E731
+    sc = Scene(means=np.asarray(means, np.float32),
+               log_scales=np.log(np.broadcast_to(np.asarray(scales, np.float32)[:, None], (m, 3))
+                                 ).astype(np.float32),
+               quats=np.tile([[1, 0, 0, 0]], (m, 1)).astype(np.float32),
+               opacity_logits=logit(np.asarray(opacities, np.float64)).astype(np.float32),
+               sh_dc=np.asarray(dc, np.float32),
+               sh_rest=(np.zeros((m, 3, 3), np.float32) if rest is None
+                        else np.asarray(rest, np.float32)))
+    return pad_scene(sc, HAND_N, 3)
+
+
+def rgb_to_dc(rgb):
+    return (np.asarray(rgb, np.float64) - 0.5) / SH_C0
+
+
+def front_camera() -> object:
+    """At the origin looking along +z; image centre (16, 16) is a pixel corner."""
+    return make_camera(np.eye(3), np.zeros(3), 32.0, 32.0, HAND_W, HAND_W)
+
+
+def hand_render(scene, cam, bg=(0.0, 0.0, 0.0)):
+    return splat.render(scene, cam, background=bg, capacity=HAND_CAP)
+
+
+def at_pixel(i: float, j: float, z: float) -> list[float]:
+    """World point (camera at origin, f = 32, c = 16) projecting onto pixel centre (i, j)."""
+    return [(i + 0.5 - 16) * z / 32, (j + 0.5 - 16) * z / 32, z]
+
+
+def test_single_isotropic_gaussian_centre_pixel():
+    colour = np.array([0.8, 0.4, 0.2])
+    sc = hand_scene([at_pixel(15, 15, 5.0)], [0.1], [0.7], [rgb_to_dc(colour)])
+    out = hand_render(sc, front_camera())
+    img = np.asarray(out.image)
+    np.testing.assert_allclose(img[15, 15], 0.7 * colour, rtol=1e-5)
+    assert float(out.alpha[15, 15]) == pytest.approx(0.7, rel=1e-5)
+    # symmetric falloff around the centre pixel
+    np.testing.assert_allclose(img[15, 14], img[15, 16], rtol=1e-5)
+    np.testing.assert_allclose(img[14, 15], img[16, 15], rtol=1e-5)
+    assert np.all(img[15, 14] < img[15, 15])
+
+
+def test_alpha_is_capped_at_099():
+    sc = hand_scene([at_pixel(15, 15, 5.0)], [0.1], [0.9999], [rgb_to_dc([1.0, 1.0, 1.0])])
+    out = hand_render(sc, front_camera())
+    assert float(out.alpha[15, 15]) == pytest.approx(0.99, rel=1e-6)
+
+
+def test_two_gaussians_composited_in_depth_order():
+    red, green = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    # listed far one first: the renderer must sort by depth
+    sc = hand_scene([at_pixel(15, 15, 6.0), at_pixel(15, 15, 5.0)], [0.12, 0.1], [0.5, 0.6],
+                    [rgb_to_dc(green), rgb_to_dc(red)])
+    bg = np.array([0.0, 0.0, 1.0])
+    out = hand_render(sc, front_camera(), bg)
+    expect = 0.6 * red + 0.4 * 0.5 * green + 0.4 * 0.5 * bg
+    np.testing.assert_allclose(np.asarray(out.image[15, 15]), expect, rtol=1e-5, atol=1e-6)
+
+
+def test_transmittance_stop_excludes_the_rest():
+    cols = np.eye(3)
+    # three opaque-ish Gaussians: T goes 1 -> 0.03 -> 9e-4 -> (2.7e-5 < 1e-4: stop)
+    sc = hand_scene([at_pixel(15, 15, z) for z in (5.0, 6.0, 7.0, 8.0)], [0.1] * 4,
+                    [0.97, 0.97, 0.97, 0.5],
+                    [rgb_to_dc(cols[0]), rgb_to_dc(cols[1]), rgb_to_dc(cols[2]),
+                     rgb_to_dc([1.0, 1.0, 1.0])])
+    bg = np.array([1.0, 1.0, 1.0])
+    out = hand_render(sc, front_camera(), bg)
+    t = 0.03 * 0.03
+    expect = 0.97 * cols[0] + 0.03 * 0.97 * cols[1] + t * bg
+    np.testing.assert_allclose(np.asarray(out.image[15, 15]), expect, rtol=2e-5, atol=1e-7)
+    assert float(out.alpha[15, 15]) == pytest.approx(1 - t, abs=1e-7)
+
+
+def test_sh_degree1_colour_depends_on_view_direction():
+    mean = np.array([0.0, 0.0, 5.0])
+    rest = np.zeros((1, 3, 3))
+    rest[0, 0] = [0.3, 0.0, 0.0]  # Y_1^-1 (the -C1 y term), red only
+    rest[0, 2] = [0.0, 0.2, 0.0]  # the -C1 x term, green only
+    dc = rgb_to_dc([0.5, 0.5, 0.5])[None]
+    sc = hand_scene([mean], [0.1], [0.8], dc, rest)
+    values = []
+    for eye in ([0.0, -3.0, 0.0], [0.0, 3.0, 0.0], [3.0, 0.0, 2.0]):
+        R, t = look_at(eye, mean, up=[0.0, -1.0, 0.0] if eye[0] == 3.0 else [1.0, 0.0, 0.0])
+        cam = make_camera(R, t, 32.0, 32.0, HAND_W, HAND_W, cx=15.5, cy=15.5)
+        out = hand_render(sc, cam)
+        d = mean - np.asarray(eye)
+        d /= np.linalg.norm(d)
+        c1 = 0.4886025119029199
+        rgb = 0.5 + np.array([-c1 * d[1] * 0.3, -c1 * d[0] * 0.2, 0.0])
+        np.testing.assert_allclose(np.asarray(out.image[15, 15]), 0.8 * rgb, rtol=1e-5)
+        values.append(np.asarray(out.image[15, 15]))
+    assert abs(values[0][0] - values[1][0]) > 0.1  # above vs below: red changes
+    assert abs(values[2][1] - values[0][1]) > 0.05  # from the side: green changes
+
+
+def test_gaussians_behind_camera_or_inside_near_plane_contribute_nothing():
+    sc = hand_scene([[0.0, 0.0, -5.0], [0.0, 0.0, 0.15], [0.0, 0.0, -0.5]], [2.0, 0.05, 1.0],
+                    [0.9, 0.9, 0.9], [rgb_to_dc([1.0, 1.0, 1.0])] * 3)
+    bg = np.array([0.2, 0.4, 0.6])
+    out = hand_render(sc, front_camera(), bg)
+    np.testing.assert_array_equal(np.asarray(out.alpha), 0.0)
+    np.testing.assert_allclose(np.asarray(out.image), np.broadcast_to(bg, (32, 32, 3)), rtol=1e-7)
+
+
+def test_background_shows_where_nothing_is():
+    sc = hand_scene([at_pixel(15, 15, 5.0)], [0.02], [0.9], [rgb_to_dc([1.0, 0.0, 0.0])])
+    bg = np.array([0.25, 0.5, 0.75])
+    out = hand_render(sc, front_camera(), bg)
+    img = np.asarray(out.image)
+    np.testing.assert_allclose(img[0, 0], bg, rtol=1e-7)
+    np.testing.assert_allclose(img[31, 5], bg, rtol=1e-7)
+    assert float(out.alpha[0, 0]) == 0.0
+    np.testing.assert_allclose(img[15, 15], 0.9 * np.array([1, 0, 0]) + 0.1 * bg, rtol=1e-5)
+
+
+def test_odd_image_size_and_principal_point():
+    rng = np.random.default_rng(4)
+    m = 60
+    sc = Scene(means=rng.normal(size=(m, 3)).astype(np.float32) * 0.5,
+               log_scales=np.full((m, 3), -2.5, np.float32),
+               quats=rng.normal(size=(m, 4)).astype(np.float32),
+               opacity_logits=rng.normal(size=m).astype(np.float32),
+               sh_dc=rng.normal(size=(m, 3)).astype(np.float32),
+               sh_rest=np.zeros((m, 0, 3), np.float32))
+    R, t = look_at([0.3, -0.2, -4.0], [0, 0, 0], [0, -1, 0])
+    cam = make_camera(R, t, 30.0, 34.0, 27, 19, cx=12.0, cy=10.5)
+    out = splat.render(sc, cam, background=BG)
+    ref, ref_alpha = reference_render(sc, cam, BG)
+    assert out.image.shape == (19, 27, 3)
+    assert psnr(out.image, ref) > 60 and psnr(out.alpha, ref_alpha) > 60
+
+
+# --------------------------------------------------------------------------- capacity
+
+def test_capacity_overflow_is_grown_not_truncated(real_cases):
+    cases, _ = real_cases
+    scene, padded, cams = cases["donut"]
+    cam = cams[0]
+    tiny = splat.Capacity(intersections=1024, chunks=16)
+    out, needed = splat._render_jit(padded, cam, jnp.asarray(BG), tiny, CONFIG)
+    assert not splat.fits(needed, tiny)
+    with pytest.raises(splat.CapacityError, match="intersections"):
+        splat.check_capacity(needed, tiny)
+    grown_out, grown = splat.render_with_capacity(padded, cam, background=BG, capacity=tiny)
+    assert grown.intersections > tiny.intersections and splat.fits(needed, grown)
+    ref, _ = reference_render(scene, cam, BG)
+    assert psnr(grown_out.image, ref) >= 45.0
+    assert psnr(out.image, ref) < 40.0  # the truncated render really was incomplete
+    with pytest.raises(splat.CapacityError):
+        splat.render(padded, cam, background=BG, capacity=tiny, max_retries=0)
+
+
+# --------------------------------------------------------------------------- gradients
+
+GRAD_W = 16
+
+
+def smooth_scene(seed: int = 0, m: int = 12) -> Scene:
+    """Large, semi-transparent Gaussians: every pixel is far inside every footprint and the
+    transmittance stays far above 1e-4, so the image is smooth in every parameter."""
+    rng = np.random.default_rng(seed)
+    return Scene(means=(rng.normal(size=(m, 3)) * [0.3, 0.3, 0.5] + [0, 0, 4]).astype(np.float32),
+                 log_scales=np.log(rng.uniform(1.5, 2.0, (m, 3))).astype(np.float32),
+                 quats=rng.normal(size=(m, 4)).astype(np.float32),
+                 opacity_logits=rng.uniform(-2.0, -0.5, m).astype(np.float32),
+                 sh_dc=rng.normal(size=(m, 3)).astype(np.float32) * 0.5,
+                 sh_rest=rng.normal(size=(m, 15, 3)).astype(np.float32) * 0.1)
+
+
+def grad_cameras():
+    cams = []
+    for eye in ([0.0, 0.0, 0.0], [0.4, -0.2, 0.1], [-0.3, 0.3, -0.2]):
+        R, t = look_at(eye, [0, 0, 4], [0, -1, 0])
+        cams.append(make_camera(R, t, 20.0, 20.0, GRAD_W, GRAD_W))
+    return cams
+
+
+WEIGHTS = np.random.default_rng(9).uniform(0, 1, (GRAD_W, GRAD_W, 3)).astype(np.float32)
+
+
+@jax.jit
+@functools.partial(chex.assert_max_traces, n=1)
+def appearance_loss_and_grad(sh_dc, sh_rest, logits, prepared):
+    def loss(dc, rest, lg):
+        out = splat.render_prepared(prepared, dc, rest, lg, background=BG)
+        return jnp.sum(out.image * WEIGHTS)
+    return jax.value_and_grad(loss, argnums=(0, 1, 2))(sh_dc, sh_rest, logits)
+
+
+def _central_difference(f, x, index, eps):
+    xp = np.array(x, np.float32, copy=True)
+    xm = np.array(x, np.float32, copy=True)
+    xp[index] += eps
+    xm[index] -= eps
+    return (float(f(xp)) - float(f(xm))) / (2 * eps)
+
+
+@pytest.fixture(scope="module")
+def prepared_rig():
+    scene = smooth_scene()
+    cams = grad_cameras()
+    cap = splat.estimate_capacity(scene, cams)
+    return scene, [splat.prepare(scene, c, capacity=cap) for c in cams]
+
+
+def test_appearance_gradients_match_finite_differences(prepared_rig):
+    scene, preps = prepared_rig
+    prep = preps[0]
+    args = [np.asarray(scene.sh_dc), np.asarray(scene.sh_rest), np.asarray(scene.opacity_logits)]
+    _, grads = appearance_loss_and_grad(*args, prep)
+    # the prepared render equals the plain one
+    full = splat.render(scene, prep.camera, background=BG)
+    ref, _ = reference_render(scene, prep.camera, BG)
+    assert psnr(full.image, ref) > 60
+    np.testing.assert_allclose(np.asarray(splat.render_prepared(prep, *args, background=BG).image),
+                               np.asarray(full.image), atol=1e-6)
+    assert float(np.min(np.asarray(full.alpha))) > 0.5 and float(np.max(full.alpha)) < 0.999
+    rng = np.random.default_rng(1)
+    for which in range(3):
+        for _ in range(4):
+            index = tuple(rng.integers(0, s) for s in args[which].shape)
+
+            def f(x, which=which):
+                a = list(args)
+                a[which] = x
+                return appearance_loss_and_grad(*a, prep)[0]
+
+            fd = _central_difference(f, args[which], index, 1e-2)
+            got = float(np.asarray(grads[which])[index])
+            assert got == pytest.approx(fd, rel=2e-2, abs=5e-3), (which, index)
+
+
+def test_training_step_does_not_recompile(prepared_rig):
+    scene, preps = prepared_rig
+    args = [np.asarray(scene.sh_dc), np.asarray(scene.sh_rest), np.asarray(scene.opacity_logits)]
+    losses = []
+    for step in range(2):
+        for prep in preps:  # three cameras, one compiled step (assert_max_traces n=1)
+            loss, _ = appearance_loss_and_grad(*args, prep)
+            losses.append(float(loss))
+        args[0] = args[0] + 0.01
+    assert len(set(losses)) == len(losses)
+
+
+def test_geometry_gradients_match_finite_differences():
+    scene = smooth_scene(seed=3, m=8)
+    cam = grad_cameras()[1]
+    cap = splat.estimate_capacity(scene, cam)
+    fields = ("means", "log_scales", "quats", "opacity_logits", "sh_dc")
+
+    @jax.jit
+    def loss_and_grad(*leaves):
+        def loss(*lv):
+            sc = scene.replace(**dict(zip(fields, lv)))
+            out, _ = splat.render_jit(sc, cam, jnp.asarray(BG), cap, CONFIG)
+            return jnp.sum(out.image * WEIGHTS)
+        return jax.value_and_grad(loss, argnums=tuple(range(len(fields))))(*leaves)
+
+    leaves = [np.asarray(getattr(scene, f)) for f in fields]
+    _, grads = loss_and_grad(*leaves)
+    rng = np.random.default_rng(2)
+    for which in range(3):
+        for _ in range(4):
+            index = tuple(rng.integers(0, s) for s in leaves[which].shape)
+
+            def f(x, which=which):
+                lv = list(leaves)
+                lv[which] = x
+                return loss_and_grad(*lv)[0]
+
+            fd = _central_difference(f, leaves[which], index, 3e-3)
+            got = float(np.asarray(grads[which])[index])
+            assert got == pytest.approx(fd, rel=3e-2, abs=1e-2), (fields[which], index)
+
+
+# --------------------------------------------------------------------------- vmap and depth
+
+def test_vmap_over_stacked_cameras_and_depth():
+    scene = smooth_scene(seed=5)
+    cams = grad_cameras()[:2]
+    cfg = splat.RenderConfig(return_depth=True)
+    cap = splat.estimate_capacity(scene, cams, cfg)
+    batched = jax.jit(jax.vmap(lambda c: splat.render_jit(scene, c, jnp.zeros(3), cap, cfg),
+                               in_axes=0))
+    outs, needed = batched(stack_cameras(cams))
+    assert outs.image.shape == (2, GRAD_W, GRAD_W, 3) and needed.shape == (2, 2)
+    for i, cam in enumerate(cams):
+        single = splat.render(scene, cam, config=cfg, capacity=cap)
+        np.testing.assert_allclose(np.asarray(outs.image[i]), np.asarray(single.image), atol=1e-6)
+        depth = np.asarray(single.depth) / np.asarray(single.alpha)
+        p = np.asarray(scene.means) @ np.asarray(cam.R).T + np.asarray(cam.t)
+        assert p[:, 2].min() - 0.5 < depth.min() and depth.max() < p[:, 2].max() + 0.5
