@@ -80,7 +80,10 @@ class RenderConfig:
       return_depth: also composite camera z into `RenderOutput.depth`.
       headroom: capacity chosen as needed x headroom (then rounded up) so nearby cameras
         and small parameter changes reuse the same compiled shapes.
-      checkpoint: rematerialise each scan step in the backward pass (bounded memory).
+      backward: "analytic": hand-written backward pass (a parallel map over chunks that
+        recomputes alphas; memory = per-chunk inputs); "autodiff": JAX autodiff of the
+        forward scan (slower; kept as a cross-check).
+      checkpoint: with backward="autodiff", rematerialise each scan step (bounded memory).
     """
 
     tile_size: int = 8
@@ -92,6 +95,7 @@ class RenderConfig:
     footprint: str = "opacity"
     return_depth: bool = False
     headroom: float = 1.2
+    backward: str = "analytic"
     checkpoint: bool = True
 
 
@@ -253,6 +257,7 @@ def footprint_extent(cov2: Array, opacity: Array, config: RenderConfig) -> jax.A
         raise ValueError(f"unknown footprint {config.footprint!r}")
     s = jnp.maximum(s, 0.0)
     ext = jnp.sqrt(2.0 * s[:, None] * jnp.maximum(cov2[:, [0, 2]], 0.0))
+    ext = jnp.where(jnp.isfinite(ext), ext, 0.0)
     return ext * (1.0 + 1e-4) + 1e-3
 
 
@@ -270,8 +275,10 @@ def project(scene: Scene, camera: Camera, config: RenderConfig = RenderConfig())
     uv, conic, depth, cov2, valid = project_geometry(scene.means, scene.log_scales, scene.quats,
                                                      camera, config)
     opacity = jax.nn.sigmoid(jnp.asarray(scene.opacity_logits, jnp.float32))
-    # Gaussians under 1/255 can never pass the skip: drop them from binning.
-    valid = valid & (opacity >= ALPHA_MIN)
+    valid = valid & jnp.all(jnp.isfinite(uv), -1) & jnp.all(jnp.isfinite(conic), -1)
+    if config.footprint == "opacity":
+        # Gaussians under 1/255 can never pass the skip: drop them from binning.
+        valid = valid & (opacity >= ALPHA_MIN)
     opacity = jnp.where(valid, opacity, 0.0)
     dirs = view_dirs(jnp.asarray(scene.means, jnp.float32), camera)
     rgb = sh_to_rgb(jnp.asarray(scene.sh_dc, jnp.float32), jnp.asarray(scene.sh_rest, jnp.float32),
@@ -404,13 +411,14 @@ def _segment_carry_scan(same: Array, vals: Array, carry0: Array) -> jax.Array:
     # inclusive segmented scan of x_b = vals_{b-1} (x_0 = carry0) with resets where not same.
     shifted = jnp.concatenate([carry0[None], vals[:-1]], 0)
     flags = ~same  # reset: the entering sum is 0
+    bshape = (-1,) + (1,) * (vals.ndim - 1)
 
     def op(a, b):
         fa, va = a
         fb, vb = b
-        return fa | fb, jnp.where(fb[:, None], vb, va + vb)
+        return fa | fb, jnp.where(fb.reshape(bshape), vb, va + vb)
 
-    shifted = jnp.where(flags[:, None], 0.0, shifted)
+    shifted = jnp.where(flags.reshape(bshape), 0.0, shifted)
     _, out = jax.lax.associative_scan(op, (flags, shifted))
     return out
 
@@ -456,6 +464,154 @@ def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
     return new_carry, (color, log_t_kept)
 
 
+def _chunk_alpha(tiles: Array, params: Array, ntx: int, tile: int):
+    """Alpha of every (chunk Gaussian, tile pixel) pair of a batch of chunks.
+
+    Returns:
+      (alpha (B, C, P), raw opacity * exp(-sigma) (B, C, P), active (B, C, P) bool where
+      alpha is neither skipped nor capped, dx (B, C, P), dy (B, C, P)).
+    """
+    u, v = params[..., 0:1], params[..., 1:2]
+    ca, cb, cc = params[..., 2:3], params[..., 3:4], params[..., 4:5]
+    op = params[..., 5:6]
+    p = jnp.arange(tile * tile)
+    px = ((tiles % ntx) * tile)[:, None] + (p % tile)[None, :]  # (B, P)
+    py = ((tiles // ntx) * tile)[:, None] + (p // tile)[None, :]
+    dx = u - (px[:, None, :].astype(jnp.float32) + 0.5)  # (B, C, P)
+    dy = v - (py[:, None, :].astype(jnp.float32) + 0.5)
+    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+    raw = op * jnp.exp(-sigma)
+    used = (sigma >= 0.0) & (raw >= ALPHA_MIN)
+    alpha = jnp.where(used, jnp.minimum(ALPHA_MAX, raw), 0.0)
+    return alpha, raw, used & (raw < ALPHA_MAX), dx, dy
+
+
+def _inclusive_products(one_m: Array) -> jax.Array:
+    """(B, C, P) running product along axis 1 (an unrolled chain: fast on CPU)."""
+    prods, run = [], None
+    for c in range(one_m.shape[1]):
+        run = one_m[:, c] if run is None else run * one_m[:, c]
+        prods.append(run)
+    return jnp.stack(prods, axis=1)
+
+
+def _forward_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
+    """Forward scan step of the analytic-gradient compositor (see `_composite_core`)."""
+    run_log_t, run_color, last_tile = carry
+    tiles, params = xs
+    feat = params[..., 6:6 + n_feat]
+    alpha, _, _, _, _ = _chunk_alpha(tiles, params, ntx, tile)
+    prod = _inclusive_products(1.0 - alpha)
+    chunk_log = jnp.log(jnp.maximum(prod[:, -1], 1e-30))
+    same = tiles == jnp.concatenate([last_tile[None], tiles[:-1]])
+    log_t_in = _segment_carry_scan(same, chunk_log, run_log_t)  # (B, P)
+    t_in = jnp.exp(log_t_in)[:, None, :]
+    keep = t_in * prod >= T_STOP
+    prod_before = jnp.concatenate([jnp.ones_like(prod[:, :1]), prod[:, :-1]], axis=1)
+    weight = jnp.where(keep, alpha * (t_in * prod_before), 0.0)
+    color = jnp.stack([jnp.sum(weight * feat[..., f:f + 1], axis=1) for f in range(n_feat)], -1)
+    kept = jnp.min(jnp.where(keep, prod, 1.0), axis=1)
+    log_t_kept = jnp.log(jnp.maximum(kept, 1e-30))
+    color_before = _segment_carry_scan(same, color, run_color)  # (B, P, F)
+    new_carry = (log_t_in[-1] + chunk_log[-1], color_before[-1] + color[-1], tiles[-1])
+    return new_carry, (color, log_t_kept, log_t_in, color_before)
+
+
+def _core_forward(gathered, tiles, ntx, tile, batch, n_tiles):
+    K, C, D = gathered.shape
+    n_feat = D - 6
+    n_pix = tile * tile
+    step = functools.partial(_forward_step, ntx=ntx, n_feat=n_feat, tile=tile)
+    carry0 = (jnp.zeros(n_pix, gathered.dtype), jnp.zeros((n_pix, n_feat), gathered.dtype),
+              jnp.asarray(-1, tiles.dtype))
+    xs = (tiles.reshape(K // batch, batch), gathered.reshape(K // batch, batch, C, D))
+    _, (color, log_t, log_t_in, color_before) = jax.lax.scan(step, carry0, xs)
+    color_t = jax.ops.segment_sum(color.reshape(K, n_pix, n_feat), tiles, n_tiles + 1)
+    log_t_t = jax.ops.segment_sum(log_t.reshape(K, n_pix), tiles, n_tiles + 1)
+    return (color_t[:n_tiles], log_t_t[:n_tiles]), (log_t_in.reshape(K, n_pix),
+                                                    color_before.reshape(K, n_pix, n_feat))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _composite_core(gathered, tiles, ntx, tile, batch, n_tiles):
+    """Per-tile composited features (n_tiles, P, F) and log transmittance (n_tiles, P).
+
+    Differentiable w.r.t. `gathered` (K, C, 6 + F) with a hand-written backward pass: with
+    the totals C and T_f of each pixel known, the gradient of every kept Gaussian i is local,
+      dC/dc_i = alpha_i T_i,  dC/dalpha_i = T_i c_i - (C - C_<=i) / (1 - alpha_i),
+      dlog T_f/dalpha_i = -1 / (1 - alpha_i),
+    so the backward pass is a parallel map over chunks (no reverse scan, no stored
+    per-pair intermediates: memory is that of the per-chunk inputs).
+    """
+    return _core_forward(gathered, tiles, ntx, tile, batch, n_tiles)[0]
+
+
+def _core_fwd(gathered, tiles, ntx, tile, batch, n_tiles):
+    out, (log_t_in, color_before) = _core_forward(gathered, tiles, ntx, tile, batch, n_tiles)
+    return out, (gathered, tiles, out[0], log_t_in, color_before)
+
+
+def _core_bwd(ntx, tile, batch, n_tiles, res, cts):
+    gathered, tiles, color_t, log_t_in, color_before = res
+    g_color, g_log_t = cts  # (n_tiles, P, F), (n_tiles, P)
+    K, C, D = gathered.shape
+    n_feat = D - 6
+    n_pix = tile * tile
+    pad = lambda x: jnp.concatenate([x, jnp.zeros_like(x[:1])], 0)  # noqa: E731 sentinel row
+    g_color, g_log_t, color_t = pad(g_color), pad(g_log_t), pad(color_t)
+    # per-pixel scalar g . C_total of each chunk's tile
+    g_dot_total = jnp.sum(g_color * color_t, axis=-1)  # (n_tiles + 1, P)
+
+    def chunk_grads(xs):
+        tl, params, lti, cb = xs  # (B,), (B, C, D), (B, P), (B, P, F)
+        g = g_color[tl]  # (B, P, F)
+        gl = g_log_t[tl]  # (B, P)
+        feat = params[..., 6:]
+        alpha, raw, active, dx, dy = _chunk_alpha(tl, params, ntx, tile)
+        one_m = 1.0 - alpha
+        prod = _inclusive_products(one_m)
+        t_in = jnp.exp(lti)[:, None, :]
+        keep = t_in * prod >= T_STOP
+        prod_before = jnp.concatenate([jnp.ones_like(prod[:, :1]), prod[:, :-1]], axis=1)
+        t_i = t_in * prod_before  # transmittance before Gaussian i
+        w = jnp.where(keep, alpha * t_i, 0.0)
+        gc = sum(g[:, None, :, f] * feat[..., f:f + 1] for f in range(n_feat))  # (B, C, P)
+        q = w * gc
+        q_incl = _inclusive_sums(q)  # sum_{j <= i} w_j g.c_j within the chunk
+        g_rest = (g_dot_total[tl] - jnp.sum(g * cb, axis=-1))[:, None, :] - q_incl
+        d_alpha = jnp.where(keep, t_i * gc - (g_rest + gl[:, None, :]) / one_m, 0.0)
+        d_feat = jnp.stack([jnp.sum(w * g[:, None, :, f], axis=-1) for f in range(n_feat)], -1)
+        e = jnp.where(active, d_alpha, 0.0)
+        d_op = jnp.sum(e * raw, axis=-1) / jnp.maximum(params[..., 5], 1e-30)
+        d_sigma = -e * raw
+        ca, cb_, cc = params[..., 2:3], params[..., 3:4], params[..., 4:5]
+        du = jnp.sum(d_sigma * (ca * dx + cb_ * dy), axis=-1)
+        dv = jnp.sum(d_sigma * (cc * dy + cb_ * dx), axis=-1)
+        d_a = jnp.sum(d_sigma * (0.5 * dx * dx), axis=-1)
+        d_b = jnp.sum(d_sigma * (dx * dy), axis=-1)
+        d_c = jnp.sum(d_sigma * (0.5 * dy * dy), axis=-1)
+        return jnp.concatenate([jnp.stack([du, dv, d_a, d_b, d_c, d_op], -1), d_feat], -1)
+
+    xs = (tiles.reshape(K // batch, batch), gathered.reshape(K // batch, batch, C, D),
+          log_t_in.reshape(K // batch, batch, n_pix),
+          color_before.reshape(K // batch, batch, n_pix, n_feat))
+    d_gathered = jax.lax.map(chunk_grads, xs).reshape(K, C, D)
+    return d_gathered, None
+
+
+_composite_core.defvjp(_core_fwd, _core_bwd)
+
+
+def _inclusive_sums(x: Array) -> jax.Array:
+    """(B, C, P) running sum along axis 1 (unrolled)."""
+    sums, run = [], None
+    for c in range(x.shape[1]):
+        run = x[:, c] if run is None else run + x[:, c]
+        sums.append(run)
+    return jnp.stack(sums, axis=1)
+
+
+
 def composite(params: Array, bins: Bins, camera: Camera, background: Array,
               config: RenderConfig = RenderConfig()) -> RenderOutput:
     """Front-to-back compositing of binned Gaussians.
@@ -483,15 +639,20 @@ def composite(params: Array, bins: Bins, camera: Camera, background: Array,
     safe = jnp.maximum(bins.gids, 0)
     gathered = params[safe]  # (K, C, 6 + F)
     gathered = gathered.at[..., 5].multiply((bins.gids >= 0).astype(params.dtype))
-    step = functools.partial(_composite_step, ntx=ntx, n_feat=n_feat, tile=tile)
-    body = jax.checkpoint(step) if config.checkpoint else step
-    xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 6 + n_feat))
-    carry0 = (jnp.zeros(n_pix, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
-    _, (color, log_t) = jax.lax.scan(body, carry0, xs)
-    color = color.reshape(K, n_pix, n_feat)
-    log_t = log_t.reshape(K, n_pix)
-    color = jax.ops.segment_sum(color, bins.tiles, n_tiles + 1)[:n_tiles]
-    log_t = jax.ops.segment_sum(log_t, bins.tiles, n_tiles + 1)[:n_tiles]
+    if config.backward == "analytic":
+        color, log_t = _composite_core(gathered, bins.tiles, ntx, tile, B, n_tiles)
+    elif config.backward == "autodiff":
+        step = functools.partial(_composite_step, ntx=ntx, n_feat=n_feat, tile=tile)
+        body = jax.checkpoint(step) if config.checkpoint else step
+        xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 6 + n_feat))
+        carry0 = (jnp.zeros(n_pix, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
+        _, (color, log_t) = jax.lax.scan(body, carry0, xs)
+        color = color.reshape(K, n_pix, n_feat)
+        log_t = log_t.reshape(K, n_pix)
+        color = jax.ops.segment_sum(color, bins.tiles, n_tiles + 1)[:n_tiles]
+        log_t = jax.ops.segment_sum(log_t, bins.tiles, n_tiles + 1)[:n_tiles]
+    else:
+        raise ValueError(f"unknown backward {config.backward!r}")
     trans = jnp.exp(log_t)
 
     def to_image(x):  # (n_tiles, P, ...) -> (H, W, ...)

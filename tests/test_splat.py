@@ -397,3 +397,26 @@ def test_vmap_over_stacked_cameras_and_depth():
         depth = np.asarray(single.depth) / np.asarray(single.alpha)
         p = np.asarray(scene.means) @ np.asarray(cam.R).T + np.asarray(cam.t)
         assert p[:, 2].min() - 0.5 < depth.min() and depth.max() < p[:, 2].max() + 0.5
+
+
+def test_analytic_backward_matches_autodiff_on_real_scene():
+    """The hand-written backward pass against JAX autodiff of the forward scan, on a real
+    scene where skips, caps and the transmittance stop all occur."""
+    scene = subsample(load_ply_scene(BIKER), 3000, seed=7)
+    cam = orbit_cameras(scene, 1, 24, 24, seed=3)[0]
+    weights = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (24, 24, 3)), jnp.float32)
+    grads = {}
+    for backward in ("analytic", "autodiff"):
+        cfg = splat.RenderConfig(backward=backward)
+        cap = splat.estimate_capacity(scene, cam, cfg)
+
+        def loss(sc, cfg=cfg, cap=cap):
+            out, _ = splat.render_jit(sc, cam, jnp.asarray(BG), cap, cfg)
+            return jnp.sum(out.image * weights) + 3.0 * jnp.sum(out.alpha * weights[..., 0])
+
+        grads[backward] = jax.jit(jax.grad(loss))(jax.tree_util.tree_map(jnp.asarray, scene))
+    for field in ("means", "log_scales", "quats", "opacity_logits", "sh_dc"):
+        a = np.asarray(getattr(grads["analytic"], field))
+        b = np.asarray(getattr(grads["autodiff"], field))
+        assert np.linalg.norm(b) > 0
+        assert np.linalg.norm(a - b) <= 1e-4 * np.linalg.norm(b), field
