@@ -94,7 +94,7 @@ def look_at(eye: Array, target: Array, up: Array) -> tuple[np.ndarray, np.ndarra
     eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
     z = target - eye
     z /= np.linalg.norm(z)
-    x = np.cross(z, -up)
+    x = np.cross(z, up)  # image right; then image down = z x right = -up (projected)
     if np.linalg.norm(x) < 1e-6:  # looking along `up`: pick any perpendicular
         helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         x = np.cross(z, helper)
@@ -503,12 +503,14 @@ def robust_centre_extent(means: Array, quantile: float = 0.9) -> tuple[np.ndarra
 
 def orbit_cameras(scene_or_means: Any, n: int, width: int, height: int, seed: int = 0, *,
                   fov_deg: float = 50.0, up: Sequence[float] = (0.0, -1.0, 0.0),
-                  quantile: float = 0.9, near: float = NEAR_PLANE) -> CameraSet:
+                  quantile: float = 0.95, margin: float = 1.1,
+                  near: float = NEAR_PLANE) -> CameraSet:
     """`n` cameras on a sphere around the scene's robust centre, each looking at it.
 
     Directions are a Fibonacci sphere with a random rotation drawn from `seed`. The distance
-    d = r_fill / sin(fov / 2) makes a sphere of the robust radius r_fill just fill the smaller
-    image side at the field of view `fov_deg`. If that would put part of the scene (radius
+    d = margin * r_fill / sin(fov / 2) makes a sphere of the robust radius r_fill (the
+    `quantile` of the centres' distances to their median) fill the smaller image side, less
+    the margin, at the field of view `fov_deg`. If that would put part of the scene (radius
     r_guard, the largest centre distance) closer than 1.5 * `near`, the camera moves back to
     r_guard + 1.5 * near and the field of view narrows so the object still fills the frame
     (tiny scenes such as a 0.2-unit donut). `up` is the world direction shown upwards (3DGS
@@ -525,6 +527,7 @@ def orbit_cameras(scene_or_means: Any, n: int, width: int, height: int, seed: in
     """
     means = getattr(scene_or_means, "means", scene_or_means)
     centre, r_fill, r_guard = robust_centre_extent(means, quantile)
+    r_fill *= margin
     half = math.radians(fov_deg) / 2.0
     dist = r_fill / math.sin(half)
     if dist - r_guard < 1.5 * near:

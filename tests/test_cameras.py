@@ -196,3 +196,14 @@ def test_orbit_cameras_large_scene_uses_fov_distance():
     assert float(cam.fx) == pytest.approx(50 / math.tan(math.radians(30)), rel=1e-5)
     _, z = _project(cam, pts)
     assert z.min() > 0.2
+
+
+def test_look_at_puts_up_at_the_top_of_the_image():
+    for up in ([0.0, -1.0, 0.0], [0.0, 0.0, 1.0]):
+        R, t = C.look_at([3.0, 1.0, 2.0], [0.0, 0.0, 0.0], up)
+        cam = C.make_camera(R, t, 50, 50, 64, 64)
+        np.testing.assert_allclose(np.asarray(R) @ np.asarray(R).T, np.eye(3), atol=1e-6)
+        assert np.linalg.det(np.asarray(R)) == pytest.approx(1.0, abs=1e-6)
+        uv, _ = _project(cam, np.array([[0.0, 0.0, 0.0], np.asarray(up) * 0.5]))
+        assert uv[1, 1] < uv[0, 1] - 1  # the up direction is higher in the image (smaller v)
+        np.testing.assert_allclose(uv[0], [32, 32], atol=1e-4)
