@@ -7,8 +7,8 @@ Pipeline per camera:
    (degree <= 3), activated opacity, and a footprint: the axis-aligned box of the ellipse on
    which opacity * exp(-sigma) = 1/255. Outside it every pixel has alpha < 1/255 and is skipped
    by the compositing rule anyway, so the footprint is exact (never drops a contribution).
-2. `bin_tiles` (integer work, no gradients): Gaussians sorted by depth, every (Gaussian, 16x16
-   tile) intersection enumerated into a fixed-capacity buffer, stable-sorted by tile, and cut
+2. `bin_tiles` (integer work, no gradients): Gaussians sorted by depth, every (Gaussian, tile)
+   intersection enumerated into a fixed-capacity buffer, sorted by (tile, depth), and cut
    into fixed-size chunks of one tile's depth-ordered list. Capacities are static
    (`Capacity`); the needed sizes are returned so overflow is detected, never truncated
    silently (`render` grows the capacity and renders again).
@@ -17,8 +17,12 @@ Pipeline per camera:
    chunk is carried across the chunks of a tile (log-space sums), which gives front-to-back
    compositing with alpha = min(0.99, opacity exp(-sigma)), the 1/255 skip and the 1e-4 stop
    (a Gaussian is used iff the transmittance after it stays >= 1e-4; the pixel stops at the
-   first that would not) exactly as in the reference rasteriser. The scan body is
-   `jax.checkpoint`ed so the backward pass stores only the per-chunk Gaussian parameters.
+   first that would not) exactly as in the reference rasteriser. The backward pass is
+   hand-written (`_composite_core`, a `jax.custom_vjp`): a parallel map over chunks that
+   recomputes alphas, so memory stays at the per-chunk inputs.
+
+Tiles are 8x8 pixels by default (`RenderConfig.tile_size`; 16 gives the identical image,
+measured slower on CPU because small Gaussians waste more pixel-Gaussian pairs).
 
 Entry points: `render` (Python-level; chooses and grows capacities), `render_jit` (pure and
 jittable, returns the needed capacities for the caller to check), and for fine-tuning with
@@ -132,7 +136,8 @@ class Projected(NamedTuple):
       opacity: (n,) sigmoid(opacity logit); 0 where culled.
       rgb: (n, 3) view-dependent colour max(SH . basis + 0.5, 0).
       extent: (n, 2) half-widths in pixels of the footprint box (see `RenderConfig.footprint`).
-      valid: (n,) bool, in front of the near plane with a non-degenerate 2D covariance.
+      valid: (n,) bool, in front of the near plane with a finite, non-degenerate 2D
+        covariance and (footprint "opacity") opacity >= 1/255.
     """
 
     uv: jax.Array
@@ -290,7 +295,7 @@ def project(scene: Scene, camera: Camera, config: RenderConfig = RenderConfig())
 
 # --------------------------------------------------------------------------- binning
 
-def tile_grid(camera: Camera, tile: int = 16) -> tuple[int, int]:
+def tile_grid(camera: Camera, tile: int = 8) -> tuple[int, int]:
     """(tiles across, tiles down) of a camera's image for square tiles of `tile` pixels."""
     return -(-camera.width // tile), -(-camera.height // tile)
 
@@ -423,47 +428,6 @@ def _segment_carry_scan(same: Array, vals: Array, carry0: Array) -> jax.Array:
     return out
 
 
-def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
-    """One scan step: a batch of B chunks, each a dense (C Gaussians x 256 pixels) block.
-
-    Within a chunk the running product of (1 - alpha) is an unrolled chain of multiplies;
-    across chunks of one tile the transmittance is carried as a log (segmented scan).
-    """
-    run_log_t, last_tile = carry
-    tiles, params = xs  # (B,), (B, C, 6 + F)
-    C = params.shape[1]
-    u, v = params[..., 0:1], params[..., 1:2]
-    ca, cb, cc = params[..., 2:3], params[..., 3:4], params[..., 4:5]
-    op = params[..., 5:6]
-    feat = params[..., 6:6 + n_feat]  # (B, C, F)
-    p = jnp.arange(tile * tile)
-    px = ((tiles % ntx) * tile)[:, None] + (p % tile)[None, :]  # (B, P)
-    py = ((tiles // ntx) * tile)[:, None] + (p // tile)[None, :]
-    dx = u - (px[:, None, :].astype(jnp.float32) + 0.5)  # (B, C, P)
-    dy = v - (py[:, None, :].astype(jnp.float32) + 0.5)
-    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-    alpha = jnp.minimum(ALPHA_MAX, op * jnp.exp(-sigma))
-    alpha = jnp.where((sigma >= 0.0) & (alpha >= ALPHA_MIN), alpha, 0.0)
-    one_m = 1.0 - alpha
-    prods, run = [], None
-    for c in range(C):  # inclusive product of (1 - alpha) along the chunk
-        run = one_m[:, c] if run is None else run * one_m[:, c]
-        prods.append(run)
-    prod = jnp.stack(prods, axis=1)  # (B, C, P)
-    chunk_log = jnp.log(jnp.maximum(prod[:, -1], 1e-30))  # (B, P)
-    same = tiles == jnp.concatenate([last_tile[None], tiles[:-1]])
-    log_t_in = _segment_carry_scan(same, chunk_log, run_log_t)  # (B, P)
-    t_in = jnp.exp(log_t_in)[:, None, :]
-    keep = t_in * prod >= T_STOP  # the pixel stops at the first Gaussian failing this
-    prod_before = jnp.concatenate([jnp.ones_like(prod[:, :1]), prod[:, :-1]], axis=1)
-    weight = jnp.where(keep, alpha * (t_in * prod_before), 0.0)
-    color = jnp.stack([jnp.sum(weight * feat[..., f:f + 1], axis=1) for f in range(n_feat)], -1)
-    kept = jnp.min(jnp.where(keep, prod, 1.0), axis=1)  # product over the kept Gaussians
-    log_t_kept = jnp.log(jnp.maximum(kept, 1e-30))
-    new_carry = (log_t_in[-1] + chunk_log[-1], tiles[-1])
-    return new_carry, (color, log_t_kept)
-
-
 def _chunk_alpha(tiles: Array, params: Array, ntx: int, tile: int):
     """Alpha of every (chunk Gaussian, tile pixel) pair of a batch of chunks.
 
@@ -495,6 +459,16 @@ def _inclusive_products(one_m: Array) -> jax.Array:
     return jnp.stack(prods, axis=1)
 
 
+def _inclusive_sums(x: Array) -> jax.Array:
+    """(B, C, P) running sum along axis 1 (unrolled)."""
+    sums, run = [], None
+    for c in range(x.shape[1]):
+        run = x[:, c] if run is None else run + x[:, c]
+        sums.append(run)
+    return jnp.stack(sums, axis=1)
+
+
+
 def _forward_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
     """Forward scan step of the analytic-gradient compositor (see `_composite_core`)."""
     run_log_t, run_color, last_tile = carry
@@ -515,6 +489,32 @@ def _forward_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
     color_before = _segment_carry_scan(same, color, run_color)  # (B, P, F)
     new_carry = (log_t_in[-1] + chunk_log[-1], color_before[-1] + color[-1], tiles[-1])
     return new_carry, (color, log_t_kept, log_t_in, color_before)
+
+
+def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
+    """Scan step of the autodiff compositor (`RenderConfig.backward="autodiff"`).
+
+    A batch of B chunks, each a dense (C Gaussians x P pixels) block. Within a chunk the
+    running product of (1 - alpha) is an unrolled chain of multiplies; across chunks of one
+    tile the transmittance is carried as a log (segmented scan).
+    """
+    run_log_t, last_tile = carry
+    tiles, params = xs  # (B,), (B, C, 6 + F)
+    feat = params[..., 6:6 + n_feat]  # (B, C, F)
+    alpha, _, _, _, _ = _chunk_alpha(tiles, params, ntx, tile)
+    prod = _inclusive_products(1.0 - alpha)  # (B, C, P)
+    chunk_log = jnp.log(jnp.maximum(prod[:, -1], 1e-30))  # (B, P)
+    same = tiles == jnp.concatenate([last_tile[None], tiles[:-1]])
+    log_t_in = _segment_carry_scan(same, chunk_log, run_log_t)  # (B, P)
+    t_in = jnp.exp(log_t_in)[:, None, :]
+    keep = t_in * prod >= T_STOP  # the pixel stops at the first Gaussian failing this
+    prod_before = jnp.concatenate([jnp.ones_like(prod[:, :1]), prod[:, :-1]], axis=1)
+    weight = jnp.where(keep, alpha * (t_in * prod_before), 0.0)
+    color = jnp.stack([jnp.sum(weight * feat[..., f:f + 1], axis=1) for f in range(n_feat)], -1)
+    kept = jnp.min(jnp.where(keep, prod, 1.0), axis=1)  # product over the kept Gaussians
+    log_t_kept = jnp.log(jnp.maximum(kept, 1e-30))
+    new_carry = (log_t_in[-1] + chunk_log[-1], tiles[-1])
+    return new_carry, (color, log_t_kept)
 
 
 def _core_forward(gathered, tiles, ntx, tile, batch, n_tiles):
@@ -600,16 +600,6 @@ def _core_bwd(ntx, tile, batch, n_tiles, res, cts):
 
 
 _composite_core.defvjp(_core_fwd, _core_bwd)
-
-
-def _inclusive_sums(x: Array) -> jax.Array:
-    """(B, C, P) running sum along axis 1 (unrolled)."""
-    sums, run = [], None
-    for c in range(x.shape[1]):
-        run = x[:, c] if run is None else run + x[:, c]
-        sums.append(run)
-    return jnp.stack(sums, axis=1)
-
 
 
 def composite(params: Array, bins: Bins, camera: Camera, background: Array,
@@ -813,7 +803,7 @@ class Prepared:
     Attributes:
       geometry: (n, 5) [u, v, A, B, C] screen means and conics.
       depth: (n,) camera z.
-      valid: (n,) bool visible and non-degenerate.
+      valid: (n,) bool, binned (see `Projected.valid`).
       dirs: (n, 3) unit view directions for SH.
       bins: tile chunks.
       camera: the camera.
