@@ -353,6 +353,9 @@ def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
     M, K, C = capacity.intersections, capacity.chunks, config.chunk_size
     ntx, nty = tile_grid(camera, config.tile_size)
     n_tiles = ntx * nty
+    if n == 0:  # an empty scene: no chunks
+        return Bins(gids=jnp.full((K, C), -1, jnp.int32), tiles=jnp.full((K,), n_tiles, jnp.int32),
+                    needed=jnp.zeros(2, jnp.int32))
     x0, x1, y0, y1, count = _tile_rects(uv, proj.extent, proj.valid, camera.width, camera.height,
                                         config.tile_size)
     key = jnp.where(count > 0, depth, jnp.inf)
@@ -626,6 +629,8 @@ def composite(params: Array, bins: Bins, camera: Camera, background: Array,
     n_pix = tile * tile
     ntx, nty = tile_grid(camera, tile)
     n_tiles = ntx * nty
+    if params.shape[0] == 0:  # an empty scene: one transparent dummy to gather from
+        params = jnp.zeros((1, params.shape[1]), params.dtype)
     safe = jnp.maximum(bins.gids, 0)
     gathered = params[safe]  # (K, C, 6 + F)
     gathered = gathered.at[..., 5].multiply((bins.gids >= 0).astype(params.dtype))

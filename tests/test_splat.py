@@ -220,6 +220,15 @@ def test_background_shows_where_nothing_is():
     np.testing.assert_allclose(img[15, 15], 0.9 * np.array([1, 0, 0]) + 0.1 * bg, rtol=1e-5)
 
 
+def test_empty_scene_renders_background():
+    sc = Scene(means=np.zeros((0, 3), np.float32), log_scales=np.zeros((0, 3), np.float32),
+               quats=np.zeros((0, 4), np.float32), opacity_logits=np.zeros(0, np.float32),
+               sh_dc=np.zeros((0, 3), np.float32), sh_rest=np.zeros((0, 0, 3), np.float32))
+    out = splat.render(sc, front_camera(), background=BG)
+    np.testing.assert_allclose(np.asarray(out.image), np.broadcast_to(BG, (32, 32, 3)), rtol=1e-7)
+    assert float(np.max(out.alpha)) == 0.0
+
+
 def test_odd_image_size_and_principal_point():
     rng = np.random.default_rng(4)
     m = 60
@@ -235,6 +244,19 @@ def test_odd_image_size_and_principal_point():
     ref, ref_alpha = reference_render(sc, cam, BG)
     assert out.image.shape == (19, 27, 3)
     assert psnr(out.image, ref) > 60 and psnr(out.alpha, ref_alpha) > 60
+
+
+@pytest.mark.parametrize("config", [
+    splat.RenderConfig(tile_size=16, chunk_size=32, chunk_batch=8),
+    splat.RenderConfig(footprint="max", chunk_size=16),
+], ids=["tile16", "footprint_max"])
+def test_tiling_and_footprint_do_not_change_the_image(real_cases, config):
+    cases, cap = real_cases
+    _, padded, cams = cases["sh3"]
+    default = splat.render(padded, cams[1], background=BG, capacity=cap)
+    other = splat.render(padded, cams[1], background=BG, config=config)
+    np.testing.assert_allclose(np.asarray(other.image), np.asarray(default.image), atol=2e-6)
+    np.testing.assert_allclose(np.asarray(other.alpha), np.asarray(default.alpha), atol=2e-6)
 
 
 # --------------------------------------------------------------------------- capacity
