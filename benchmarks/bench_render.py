@@ -230,7 +230,8 @@ def main() -> int:
         "",
         f"Brute-force NumPy float64 reference (tests/_scenes.py, every pixel against every "
         f"Gaussian) on one {ref['size']}² image of the subset: {ref['reference_s']:.2f} s vs "
-        f"{ref['renderer_s']:.4f} s for the renderer ({ref['reference_s'] / ref['renderer_s']:.0f}×).",
+        f"{ref['renderer_s']:.4f} s for the renderer "
+        f"({ref['reference_s'] / ref['renderer_s']:.0f}×).",
         "",
     ]
     full512 = next((r for r in rows if r["scene"] == "full" and r["size"] == 512

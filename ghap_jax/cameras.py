@@ -477,7 +477,8 @@ def _read_json(path: Path) -> Any:
     except OSError as exc:
         raise CameraFormatError(f"{path}: cannot read ({exc.strerror})") from None
     except json.JSONDecodeError as exc:
-        raise CameraFormatError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        raise CameraFormatError(
+            f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
 
 
 # --------------------------------------------------------------------------- orbit rigs

@@ -38,7 +38,8 @@ def pad_scene(scene: Scene, n: int, k: int) -> Scene:
     return Scene(
         means=np.concatenate([f(scene.means), np.zeros((pad, 3), np.float32)]),
         log_scales=np.concatenate([f(scene.log_scales), np.full((pad, 3), -3.0, np.float32)]),
-        quats=np.concatenate([f(scene.quats), np.tile([[1, 0, 0, 0]], (pad, 1)).astype(np.float32)]),
+        quats=np.concatenate([f(scene.quats),
+                              np.tile([[1, 0, 0, 0]], (pad, 1)).astype(np.float32)]),
         opacity_logits=np.concatenate([f(scene.opacity_logits), np.full(pad, -30.0, np.float32)]),
         sh_dc=np.concatenate([f(scene.sh_dc), np.zeros((pad, 3), np.float32)]),
         sh_rest=np.concatenate([rest, np.zeros((pad, k, 3), np.float32)]))
