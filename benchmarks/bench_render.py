@@ -14,6 +14,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -92,10 +93,13 @@ def run_case(kind: str, size: int, n_cams: int, tile: int | None) -> dict:
         return jnp.mean(jnp.abs(img - target))
 
     step = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))
+    ft_config = dataclasses.replace(config, footprint="max")  # bins valid as opacities change
+    _, ft_cap = splat.prepare_cameras(scene, cams, config=ft_config)  # compiles prepare
     prep_times, preps = [], []
     for cam in cams:
         t = time.perf_counter()
-        preps.append(jax.block_until_ready(splat.prepare(scene, cam, config=config, capacity=cap)))
+        preps.append(jax.block_until_ready(splat.prepare(scene, cam, config=ft_config,
+                                                         capacity=ft_cap)))
         prep_times.append(time.perf_counter() - t)
     args = (scene.sh_dc, scene.sh_rest, scene.opacity_logits)
     compile_bwd = _timed(step, *args, preps[0])
@@ -118,7 +122,7 @@ def run_case(kind: str, size: int, n_cams: int, tile: int | None) -> dict:
         "capacity": [cap.intersections, cap.chunks],
         "forward_s": float(np.median(fwd_times)), "forward_min_s": float(np.min(fwd_times)),
         "forward_compile_s": compile_fwd,
-        "prepare_s": float(np.median(prep_times[1:] or prep_times)),
+        "prepare_s": float(np.median(prep_times)),
         "fwd_bwd_s": float(np.median(bwd_times)), "fwd_bwd_min_s": float(np.min(bwd_times)),
         "fwd_bwd_compile_s": compile_bwd,
         "fwd_bwd_with_binning_s": float(np.median(full_times)),
@@ -210,8 +214,8 @@ def main() -> int:
         f"for the 10% GHAP reduction until the reduction is merged. {args.cameras} orbit "
         "cameras per case. *forward*: projection + binning + compositing in one jitted call. "
         "*fwd+bwd*: value and gradients w.r.t. SH and opacity logits of an L1 loss with frozen "
-        "geometry (projection and binning once per camera with `prepare`, the fine-tuning "
-        "setting); *fwd+bwd incl. binning*: the same gradients with projection and binning "
+        "geometry (projection and binning once per camera with `prepare`, footprint \"max\" "
+        "so the bins stay valid while opacities change: the fine-tuning setting); *fwd+bwd incl. binning*: the same gradients with projection and binning "
         "inside the differentiated function. Peak RSS: whole process (scene, JAX runtime, "
         "compilation) of a fresh process per case.",
         "",

@@ -834,13 +834,27 @@ def _prepare_impl(scene: Scene, camera: Camera, capacity: Capacity, config: Rend
 _prepare_jit = jax.jit(_prepare_impl, static_argnames=("capacity", "config"))
 
 
-def prepare(scene: Scene, camera: Camera, *, config: RenderConfig = RenderConfig(),
+FINETUNE_CONFIG = RenderConfig(footprint="max")
+"""Default for `prepare`: footprints as if every opacity were 1, so the bins stay exact while
+the fine-tune changes opacities (the "opacity" footprint is exact only for the opacities the
+bins were made with)."""
+
+
+def prepare(scene: Scene, camera: Camera, *, config: RenderConfig = FINETUNE_CONFIG,
             capacity: Capacity | None = None, max_retries: int = 3) -> Prepared:
     """Project and bin once per camera for fine-tuning colour and opacity (frozen geometry).
 
-    Use config.footprint="max" when opacities will grow during the fine-tune: the default
-    footprint is exact only for the opacities of `scene`. Reuse one `capacity` (e.g. from
-    `estimate_capacity` over all cameras) so every `Prepared` has the same shapes.
+    Args:
+      scene: the scene; only its geometry (means, scales, rotations) is baked in.
+      camera: the camera.
+      config: renderer settings; the default footprint "max" keeps the bins valid for any
+        opacities and colours (use the same tile and chunk settings in `render_prepared`).
+      capacity: buffer sizes; pass one shared capacity (see `prepare_cameras`) so every
+        `Prepared` has the same shapes and a jitted step compiles once.
+      max_retries: grown capacities to try before raising `CapacityError`.
+
+    Returns:
+      `Prepared` (a pytree).
     """
     if capacity is None:
         capacity = estimate_capacity(scene, camera, config)
@@ -852,6 +866,29 @@ def prepare(scene: Scene, camera: Camera, *, config: RenderConfig = RenderConfig
             check_capacity(prep.bins.needed, capacity)  # raises
         capacity = _grown(capacity, prep.bins.needed, config)
     raise AssertionError("unreachable")
+
+
+def prepare_cameras(scene: Scene, cameras: Sequence[Camera], *,
+                    config: RenderConfig = FINETUNE_CONFIG,
+                    capacity: Capacity | None = None) -> tuple[list[Prepared], Capacity]:
+    """`prepare` for many cameras with one shared capacity (equal shapes: one compile).
+
+    Returns:
+      (one `Prepared` per camera, the shared capacity).
+    """
+    cameras = list(cameras)
+    if capacity is None:
+        capacity = estimate_capacity(scene, cameras, config)
+    while True:
+        preps = []
+        for camera in cameras:
+            prep = _prepare_jit(scene, camera, capacity, config)
+            if not fits(prep.bins.needed, capacity):
+                capacity = _grown(capacity, prep.bins.needed, config)
+                break
+            preps.append(prep)
+        else:
+            return preps, capacity
 
 
 def render_prepared(prepared: Prepared, sh_dc: Array, sh_rest: Array, opacity_logits: Array,

@@ -328,9 +328,9 @@ def _central_difference(f, x, index, eps):
 @pytest.fixture(scope="module")
 def prepared_rig():
     scene = smooth_scene()
-    cams = grad_cameras()
-    cap = splat.estimate_capacity(scene, cams)
-    return scene, [splat.prepare(scene, c, capacity=cap) for c in cams]
+    preps, cap = splat.prepare_cameras(scene, grad_cameras())
+    assert all(p.bins.gids.shape == (cap.chunks, 64) for p in preps)
+    return scene, preps
 
 
 def test_appearance_gradients_match_finite_differences(prepared_rig):
@@ -358,6 +358,17 @@ def test_appearance_gradients_match_finite_differences(prepared_rig):
             fd = _central_difference(f, args[which], index, 1e-2)
             got = float(np.asarray(grads[which])[index])
             assert got == pytest.approx(fd, rel=2e-2, abs=5e-3), (which, index)
+
+
+def test_prepared_bins_stay_exact_when_opacity_grows(prepared_rig, real_cases):
+    cases, cap = real_cases
+    _, padded, cams = cases["biker"]
+    prep = splat.prepare(padded, cams[0])  # footprint "max"
+    logits = np.asarray(padded.opacity_logits) + 3.0  # every opacity grows
+    grown = padded.replace(opacity_logits=logits)
+    want = splat.render(grown, cams[0], background=BG, capacity=None)
+    got = splat.render_prepared(prep, padded.sh_dc, padded.sh_rest, logits, background=BG)
+    np.testing.assert_allclose(np.asarray(got.image), np.asarray(want.image), atol=2e-6)
 
 
 def test_training_step_does_not_recompile(prepared_rig):
