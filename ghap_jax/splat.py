@@ -760,6 +760,9 @@ def render(scene: Scene, camera: Camera, *, background: Array = (0.0, 0.0, 0.0),
            max_retries: int = 3) -> RenderOutput:
     """Render one image; chooses the capacity when None and grows it on overflow.
 
+    A host-level function (it checks the needed capacity on the host): not for use under
+    `jax.jit`/`jax.grad`; differentiate `render_jit` or `render_prepared` instead.
+
     Args:
       scene: the scene (n Gaussians).
       camera: the camera.
