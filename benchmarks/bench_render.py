@@ -115,11 +115,13 @@ def run_case(kind: str, size: int, n_cams: int, tile: int | None) -> dict:
     _timed(full, scene.sh_dc, scene.opacity_logits, cams[0])
     full_times = [_timed(full, scene.sh_dc, scene.opacity_logits, c) for c in cams]
     needed = np.stack(needed)
+    ft_needed = np.stack([np.asarray(p.bins.needed) for p in preps])
     return {
         "scene": kind, "gaussians": scene.count, "size": size, "cameras": n_cams,
         "tile": config.tile_size, "chunk": config.chunk_size,
         "intersections_mean": float(needed[:, 0].mean()),
         "capacity": [cap.intersections, cap.chunks],
+        "ft_intersections_mean": float(ft_needed[:, 0].mean()),
         "forward_s": float(np.median(fwd_times)), "forward_min_s": float(np.min(fwd_times)),
         "forward_compile_s": compile_fwd,
         "prepare_s": float(np.median(prep_times)),
@@ -215,19 +217,23 @@ def main() -> int:
         "cameras per case. *forward*: projection + binning + compositing in one jitted call. "
         "*fwd+bwd*: value and gradients w.r.t. SH and opacity logits of an L1 loss with frozen "
         "geometry (projection and binning once per camera with `prepare`, footprint \"max\" "
-        "so the bins stay valid while opacities change: the fine-tuning setting); *fwd+bwd incl. binning*: the same gradients with projection and binning "
-        "inside the differentiated function. Peak RSS: whole process (scene, JAX runtime, "
+        "so the bins stay valid while opacities change: the fine-tuning setting); "
+        "*fwd+bwd incl. binning*: the same gradients with projection and binning inside the "
+        "differentiated function (per-call footprint \"opacity\", exact for the current "
+        "opacities, so fewer intersections: *isects* vs *isects (max)*). Peak RSS: whole "
+        "process (scene, JAX runtime, "
         "compilation) of a fresh process per case.",
         "",
-        "| scene | size | tiles | isects | forward s | compile s | prepare s | fwd+bwd s | "
-        "compile s | fwd+bwd incl. binning s | peak RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| scene | size | tiles | isects | forward s | compile s | isects (max) | prepare s | "
+        "fwd+bwd s | compile s | fwd+bwd incl. binning s | peak RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['scene']} ({r['gaussians']:,}) | {r['size']}² | {r['tile']}×{r['tile']} | "
             f"{r['intersections_mean']:,.0f} | {r['forward_s']:.3f} [{r['forward_min_s']:.3f}] | "
-            f"{r['forward_compile_s']:.1f} | {r['prepare_s']:.3f} | "
+            f"{r['forward_compile_s']:.1f} | {r['ft_intersections_mean']:,.0f} | "
+            f"{r['prepare_s']:.3f} | "
             f"{r['fwd_bwd_s']:.3f} [{r['fwd_bwd_min_s']:.3f}] | {r['fwd_bwd_compile_s']:.1f} | "
             f"{r['fwd_bwd_with_binning_s']:.3f} | {r['peak_rss_mb']:.0f} |")
     lines += [
