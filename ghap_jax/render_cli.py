@@ -95,7 +95,8 @@ def run_render(args: argparse.Namespace) -> int:
         if args.orbit is not None:
             width = args.width or 512
             height = args.height or width
-            rig = cam_mod.orbit_cameras(scene, args.orbit, width, height, seed=args.seed)
+            rig = cam_mod.orbit_cameras(scene, args.orbit, width, height,
+                                       seed=getattr(args, "seed", 0))
         else:
             rig = cam_mod.load_cameras(args.cameras)
             if len(rig) == 0:
