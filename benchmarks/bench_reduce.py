@@ -59,11 +59,11 @@ def worker(n: int, ratio: float, cost: str, repeats: int) -> dict:
     """One configuration, in this process: build the scene, reduce it 1 + repeats times."""
     from synthetic import biker, children_of
 
-    from ghap_jax.gmr import GMRConfig
     from ghap_jax.reduce import ReduceConfig, reduce
 
     scene = children_of(biker(), n)
-    config = ReduceConfig(gmr=GMRConfig(cost=cost))
+    default = ReduceConfig()
+    config = dataclasses.replace(default, gmr=dataclasses.replace(default.gmr, cost=cost))
     before = _rss_mb()
     t0 = time.perf_counter()
     _, first = reduce(scene, ratio=ratio, config=config)
@@ -223,7 +223,8 @@ def main() -> None:
     header = (f"Machine: {machine()}. Measured {time.strftime('%Y-%m-%d')}; median of "
               f"{args.repeats} runs after a first (compiling) call; persistent compilation "
               "cache off for the table. Default settings (block size ≤ 256, relative "
-              "tolerance 1e-4, at most 100 rounds, nearest-donor appearance).")
+              "tolerance 1e-4, at most 100 rounds, moment-matched covariances, blended colour, "
+              "mass-preserving opacity).")
     write_section(render(rows, cli, loops, header), args.out)
 
 

@@ -118,7 +118,8 @@ def _reduce_config(args: argparse.Namespace):
     base = ReduceConfig.reference() if args.preset == "reference" else ReduceConfig()
     gmr = base.gmr
     gmr_changes = {k: v for k, v in (("cost", args.cost), ("max_iters", args.max_iters),
-                                     ("rtol", args.tol), ("atol", args.atol)) if v is not None}
+                                     ("rtol", args.tol), ("atol", args.atol),
+                                     ("covariance_update", args.covariance)) if v is not None}
     part = base.partition
     if args.depth is not None:
         part = PartitionConfig(depth=args.depth, axis=args.axis or part.axis)
@@ -127,8 +128,10 @@ def _reduce_config(args: argparse.Namespace):
     elif args.axis is not None:
         part = dataclasses.replace(part, axis=args.axis)
     changes = {}
-    if args.appearance == "blend":
-        changes.update(colour="blend", opacity="union")
+    if args.appearance is not None:
+        blend = args.appearance == "blend"
+        changes.update(colour="blend" if blend else "nearest",
+                       opacity="union" if blend else "nearest")
     if args.seed is not None:
         changes["seed"] = args.seed
     try:
@@ -171,7 +174,8 @@ def cmd_reduce(args: argparse.Namespace) -> int:
         "objective": info.objective, "reseeded": info.reseeded,
         "unconverged_blocks": info.unconverged_blocks,
         "depth": info.depth, "blocks": info.num_blocks, "block_size": info.block_size,
-        "cost": config.gmr.cost, "appearance": args.appearance,
+        "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
+        "colour": config.colour, "opacity": config.opacity,
     }
     if args.json:
         print(json.dumps(report))
@@ -211,7 +215,33 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"wrote {out / 'full.ply'} and {out / 'reduced.ply'} "
           f"({(out / 'reduced.ply').stat().st_size / 2**20:.1f} MiB vs "
           f"{(out / 'full.ply').stat().st_size / 2**20:.1f} MiB)")
+    if args.views:
+        _demo_renders(scene, reduced, out, args.views)
     return EXIT_OK
+
+
+def _demo_renders(full, reduced, out: Path, views: int) -> None:
+    """Render both scenes from orbit cameras; write full | reduced PNGs and print PSNR."""
+    import numpy as np
+
+    from ghap_jax import splat
+    from ghap_jax.cameras import orbit_cameras
+    from ghap_jax.render_cli import write_png
+
+    t0 = time.perf_counter()
+    rig = orbit_cameras(full, views, 256, 256, seed=0)
+    # One capacity per scene for all views, so each scene compiles its renderer once.
+    caps = [splat.estimate_capacity(s, rig.cameras) for s in (full, reduced)]
+    scores = []
+    for name, camera in zip(rig.names, rig.cameras):
+        before = np.asarray(splat.render(full, camera, capacity=caps[0]).image)
+        after = np.asarray(splat.render(reduced, camera, capacity=caps[1]).image)
+        mse = float(np.mean((before - after) ** 2))
+        scores.append(10.0 * np.log10(1.0 / max(mse, 1e-12)))
+        write_png(out / f"{name}_full_vs_reduced.png", np.concatenate([before, after], axis=1))
+    print(f"rendered {views} orbit views at 256x256 in {time.perf_counter() - t0:.1f} s: "
+          f"PSNR of the 10% scene against the full one {np.mean(scores):.2f} dB "
+          f"(black background, no fine-tuning; full | reduced side by side in {out})")
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
@@ -270,11 +300,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="relative objective change that stops a block (default 1e-4)")
     red.add_argument("--atol", type=float, default=None, help="absolute tolerance")
     red.add_argument("--seed", type=int, default=None)
-    red.add_argument("--appearance", choices=["nearest", "blend"], default="nearest",
-                     help="nearest: copy the donor's colour and opacity (the reference); "
-                          "blend: opacity-weighted colour, opacity 1 - prod(1 - alpha)")
+    red.add_argument("--appearance", choices=["nearest", "blend"], default=None,
+                     help="blend (default): opacity-weighted colour, opacity "
+                          "1 - prod(1 - alpha); nearest: copy the donor's (the reference)")
+    red.add_argument("--covariance", choices=["auto", "mean", "moment"], default=None,
+                     help="merged covariance: moment (default; covers the members), mean "
+                          "(the released code's), auto (the cost's exact barycentre)")
     red.add_argument("--preset", choices=["default", "reference"], default="default",
-                     help="reference: the released code's settings (depth 10, atol 1e-5)")
+                     help="reference: the released code's recipe (depth 10, atol 1e-5, "
+                          "mean covariance, nearest-donor appearance)")
     red.add_argument("--force", action="store_true", help="replace an existing output")
     red.add_argument("--json", action="store_true", help="print one JSON object")
     _add_on_invalid(red)
@@ -290,7 +324,15 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="build a procedural scene, reduce it, write both")
     demo.add_argument("--out", default="ghap_demo", help="folder for full.ply, reduced.ply")
     demo.add_argument("--count", type=_positive_int, default=200_000)
+    demo.add_argument("--views", type=int, default=4,
+                      help="orbit views rendered before/after (0: none)")
     demo.set_defaults(run=cmd_demo)
+
+    from ghap_jax.render_cli import add_render_arguments, run_render
+
+    ren = sub.add_parser("render", help="render a scene to PNG images")
+    add_render_arguments(ren)
+    ren.set_defaults(run=run_render)
     return parser
 
 

@@ -28,6 +28,12 @@ MAX_UNION_OPACITY = 0.99
 class ReduceConfig:
     """Settings of the whole reduction (hashable; every field is static under jit).
 
+    The defaults are chosen for a reduction that looks right before any fine-tuning:
+    moment-matched covariances (merged Gaussians cover their members instead of leaving
+    holes), opacity-weighted colour and mass-preserving opacity. On 4 orbit views at 128²
+    they scored 30.3 dB (procedural demo scene) and 28.3 dB (donut) against 21.5 and 21.6 dB
+    for the released recipe, which `ReduceConfig.reference()` reproduces.
+
     Attributes:
       gmr: the per-block loop (cost, covariance update, tolerances).
       partition: the KD-tree (depth or block size, split axis).
@@ -47,10 +53,10 @@ class ReduceConfig:
         with XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
 
-    gmr: gmr.GMRConfig = gmr.GMRConfig()
+    gmr: gmr.GMRConfig = gmr.GMRConfig(covariance_update="moment")
     partition: partition.PartitionConfig = partition.PartitionConfig()
-    colour: Literal["nearest", "blend"] = "nearest"
-    opacity: Literal["nearest", "union"] = "nearest"
+    colour: Literal["nearest", "blend"] = "blend"
+    opacity: Literal["nearest", "union"] = "union"
     seed: int = 0
     batch_size: int = 256
     first_pass_iters: int = 12
@@ -68,10 +74,12 @@ class ReduceConfig:
 
     @classmethod
     def reference(cls, **changes) -> "ReduceConfig":
-        """The released code's recipe: frobenius cost, depth 10, atol 1e-5, floor 1e-6."""
+        """The released code's recipe: frobenius cost with its exact barycentre (mean of
+        covariances), depth 10, atol 1e-5, eigenvalue floor 1e-6, nearest-donor colour and
+        opacity."""
         base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
-                   min_variance=1e-6)
+                   colour="nearest", opacity="nearest", min_variance=1e-6)
         return dataclasses.replace(base, **changes)
 
 

@@ -133,7 +133,8 @@ def test_blend_and_union_by_hand(cost):
 
 def test_nearest_copies_donor_appearance_and_extras():
     scene, alpha, sh_dc, _ = _two_clusters()
-    config = R.ReduceConfig(partition=PartitionConfig(depth=0))
+    config = R.ReduceConfig(partition=PartitionConfig(depth=0), colour="nearest",
+                            opacity="nearest")
     out, _ = R.reduce(scene, count=2, config=config)
     for j in range(2):
         donor = int(out.extras["tag"][j])
@@ -160,3 +161,6 @@ def test_reference_preset():
     config = R.ReduceConfig.reference()
     assert config.gmr.cost == "frobenius" and config.gmr.atol == 1e-5 and config.gmr.rtol == 0
     assert config.partition.depth == 10 and config.min_variance == 1e-6
+    assert not config.gmr.moment_matching and config.colour == config.opacity == "nearest"
+    default = R.ReduceConfig()
+    assert default.gmr.moment_matching and (default.colour, default.opacity) == ("blend", "union")

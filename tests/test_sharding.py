@@ -24,8 +24,10 @@ assert jax.device_count() == 4, jax.devices()
 scene = read_scene(sys.argv[1])
 out = {}
 for cost in ("frobenius", "kl"):
-    runs = [reduce(scene, ratio=0.1, config=ReduceConfig(shard=shard, batch_size=30,
-                                                          gmr=GMRConfig(cost=cost)))
+    # Nearest-donor appearance, so that colours and opacities expose the donor choices.
+    runs = [reduce(scene, ratio=0.1, config=ReduceConfig(
+                shard=shard, batch_size=30, colour="nearest", opacity="nearest",
+                gmr=GMRConfig(cost=cost, covariance_update="moment")))
             for shard in (True, False)]
     (a, ia), (b, ib) = runs
     out[cost] = dict(
