@@ -17,8 +17,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
-import re
 import resource
 import statistics
 import subprocess
@@ -30,25 +28,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+from _results import machine, write_section  # noqa: E402
+
 SIZES = [152_746, 500_000, 1_500_000, 3_000_000]
 RATIOS = [0.1, 0.2]
 COSTS = ["frobenius", "kl"]
-BEGIN, END = "<!-- bench_reduce:begin -->", "<!-- bench_reduce:end -->"
-
-
-def machine() -> str:
-    import jax
-
-    model = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{os.cpu_count()} cores ({model}), {platform.system()}, Python "
-            f"{platform.python_version()}, jax {jax.__version__} on {jax.default_backend()}")
 
 
 def _rss_mb() -> float:
@@ -151,7 +135,7 @@ def reference_loop(cost: str, preset: str) -> dict:
 
 
 def render(rows: list[dict], cli: dict, loops: list[dict], header: str) -> str:
-    lines = [BEGIN, "## Reduction (`benchmarks/bench_reduce.py`)", "", header, ""]
+    lines = ["## Reduction (`benchmarks/bench_reduce.py`)", "", header, ""]
     lines += ["| n | ρ | cost | out | depth / block | first call s | compile s | run s "
               "(partition / solve / assemble) | iters mean / max | objective | reseeded "
               "| peak RSS MB |", "|" + "---|" * 12]
@@ -183,17 +167,7 @@ def render(rows: list[dict], cli: dict, loops: list[dict], header: str) -> str:
                 f"{r['loop_s'] / r['ours_s']:.0f}× | {r['loop_objective']:.6g} | "
                 f"{r['ours_objective']:.6g} | {r['loop_iters']:.2f} / {r['ours_iters']:.2f} |")
         lines.append("")
-    lines.append(END)
     return "\n".join(lines)
-
-
-def write_section(text: str, path: Path) -> None:
-    old = path.read_text() if path.exists() else "# Benchmark results\n"
-    if BEGIN in old:
-        new = re.sub(re.escape(BEGIN) + ".*?" + re.escape(END), lambda _: text, old, flags=re.S)
-    else:
-        new = old.rstrip() + "\n\n" + text + "\n"
-    path.write_text(new)
 
 
 def main() -> None:
@@ -225,7 +199,7 @@ def main() -> None:
               "cache off for the table. Default settings (block size ≤ 256, relative "
               "tolerance 1e-4, at most 100 rounds, moment-matched covariances, blended colour, "
               "mass-preserving opacity).")
-    write_section(render(rows, cli, loops, header), args.out)
+    write_section("bench_reduce", render(rows, cli, loops, header), args.out)
 
 
 if __name__ == "__main__":

@@ -1,13 +1,12 @@
 """Renderer benchmark: forward and forward+backward (SH + opacity gradients) times.
 
-Scenes: the biker (152,746 Gaussians, ../shared/data) and a random 10% subset of it, a
-stand-in for the 10% GHAP reduction until the reduction pipeline is merged. Resolutions 256^2
+Scenes: the biker (152,746 Gaussians, ../shared/data) and its 10% GHAP reduction (15,274). Resolutions 256^2
 and 512^2; orbit cameras; median over cameras after compilation; compile time separately;
 peak resident memory of a fresh process per case; and the brute-force NumPy reference's time
 on one small image for a ratio.
 
 Usage:
-  python benchmarks/bench_render.py [--cameras 5] [--write benchmarks/RESULTS_render.md]
+  python benchmarks/bench_render.py [--cameras 5]   # writes its section of RESULTS.md
   python benchmarks/bench_render.py --case full:512   # one case, JSON on stdout (internal)
 """
 
@@ -16,8 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import resource
 import subprocess
 import sys
@@ -29,6 +26,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _results import RESULTS, machine, write_section  # noqa: E402
 BIKER = ROOT / ".." / "shared" / "data" / "3dgs_playcanvas_biker" / "biker_decoded_inria_sh0.ply"
 
 
@@ -42,12 +42,12 @@ def load_scene(path: Path):
 
 
 def scene_for(kind: str):
-    from ghap_jax.scene import take
+    """The full biker, or its 10% GHAP reduction (default settings)."""
+    from ghap_jax.reduce import reduce
     scene = load_scene(BIKER)
     if kind == "full":
         return scene
-    idx = np.sort(np.random.default_rng(0).choice(scene.count, scene.count // 10, replace=False))
-    return take(scene, idx)
+    return reduce(scene, ratio=0.1)[0]
 
 
 def _rss_mb() -> float:
@@ -154,26 +154,12 @@ def run_reference(size: int) -> dict:
             "renderer_s": time.perf_counter() - t}
 
 
-def machine() -> str:
-    model = "unknown"
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import jax
-    return (f"{model}, nproc={os.cpu_count()}, Python {platform.python_version()}, "
-            f"jax {jax.__version__} (CPU), load average at start "
-            f"{', '.join(f'{x:.2f}' for x in os.getloadavg())}")
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cameras", type=int, default=5)
     ap.add_argument("--case", help="internal: scene:size[:tile]")
     ap.add_argument("--reference", type=int, help="internal: reference timing at this size")
-    ap.add_argument("--write", type=Path, help="write the markdown section to this file")
+    ap.add_argument("--write", type=Path, help="results file (default benchmarks/RESULTS.md)")
     ap.add_argument("--sizes", default="256,512")
     ap.add_argument("--tile16", action="store_true", help="also time 16x16 tiles (forward)")
     args = ap.parse_args()
@@ -209,12 +195,10 @@ def main() -> int:
     lines = [
         "## Renderer (issue 3): `benchmarks/bench_render.py`",
         "",
-        f"Machine: {info}. The 2 cores were shared with another process during the run, so "
-        "times are noisy (medians over cameras; minima in brackets).",
+        f"Machine: {info}. Medians over cameras; minima in brackets.",
         "",
-        f"Scenes: biker (152,746 Gaussians, SH0) and a random 10% subset (15,274) standing in "
-        f"for the 10% GHAP reduction until the reduction is merged. {args.cameras} orbit "
-        "cameras per case. *forward*: projection + binning + compositing in one jitted call. "
+        f"Scenes: biker (152,746 Gaussians, SH0) and its 10% GHAP reduction (15,274, default "
+        f"settings; *subset* below). {args.cameras} orbit cameras per case. *forward*: projection + binning + compositing in one jitted call. "
         "*fwd+bwd*: value and gradients w.r.t. SH and opacity logits of an L1 loss with frozen "
         "geometry (projection and binning once per camera with `prepare`, footprint \"max\" "
         "so the bins stay valid while opacities change: the fine-tuning setting); "
@@ -259,8 +243,7 @@ def main() -> int:
         ]
     text = "\n".join(lines)
     print(text)
-    if args.write:
-        args.write.write_text(text)
+    write_section("bench_render", text, args.write or RESULTS)
     return 0
 
 

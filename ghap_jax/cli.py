@@ -111,7 +111,6 @@ def _check_output(inp: Path, out: Path, force: bool) -> None:
 
 
 def _reduce_config(args: argparse.Namespace):
-    from ghap_jax.gmr import GMRConfig
     from ghap_jax.partition import PartitionConfig
     from ghap_jax.reduce import ReduceConfig
 
