@@ -114,9 +114,10 @@ def test_console_script_runs_as_a_process(tmp_path):
 
 
 def test_demo_small(tmp_path, capsys):
-    assert run("demo", "--out", tmp_path, "--count", 20_000) == 0
+    assert run("demo", "--out", tmp_path, "--count", 20_000, "--views", 1) == 0
     text = capsys.readouterr().out
-    assert "reduced to 2,000 Gaussians" in text
+    assert "reduced to 2,000 Gaussians" in text and "PSNR of the 10% scene" in text
+    assert (tmp_path / "orbit_000_full_vs_reduced.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert read_scene(tmp_path / "reduced.ply").count == 2_000
     assert read_scene(tmp_path / "full.ply").count == 20_000
 
