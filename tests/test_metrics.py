@@ -1,0 +1,114 @@
+"""Metrics against hand-computed values, identities and an independent NumPy/SciPy SSIM."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from ghap_jax import metrics
+
+
+def _rand(shape, seed=0):
+    return np.random.default_rng(seed).uniform(size=shape).astype(np.float32)
+
+
+def test_psnr_hand_values():
+    a = np.zeros((4, 4, 3), np.float32)
+    b = np.full((4, 4, 3), 0.1, np.float32)  # MSE 0.01 -> 20 dB
+    assert float(metrics.psnr(a, b)) == pytest.approx(20.0, abs=1e-4)
+    c = a.copy()
+    c[0, 0, 0] = 1.0  # MSE = 1/48
+    assert float(metrics.psnr(a, c)) == pytest.approx(10 * math.log10(48), abs=1e-4)
+    assert float(metrics.psnr(a, b, peak=255.0)) == pytest.approx(
+        10 * math.log10(255.0 ** 2 / 0.01), abs=1e-3)
+
+
+def test_psnr_identical_is_inf():
+    x = _rand((8, 8, 3))
+    assert np.isinf(float(metrics.psnr(x, x)))
+
+
+def test_masked_psnr_counts_covered_pixels_only():
+    ref = np.zeros((4, 4, 3), np.float32)
+    img = ref.copy()
+    img[:2] = 0.1                      # error only in the top half
+    mask = np.zeros((4, 4), bool)
+    mask[:2] = True
+    assert float(metrics.masked_psnr(img, ref, mask)) == pytest.approx(20.0, abs=1e-4)
+    # full frame sees half the error: MSE 0.005
+    assert float(metrics.psnr(img, ref)) == pytest.approx(10 * math.log10(200), abs=1e-4)
+    assert np.isnan(float(metrics.masked_psnr(img, ref, np.zeros((4, 4)))))
+    full = metrics.masked_psnr(img, ref, np.ones((4, 4)))
+    assert float(full) == pytest.approx(float(metrics.psnr(img, ref)), abs=1e-4)
+
+
+def test_ssim_identities():
+    x = _rand((24, 20, 3))
+    assert float(metrics.ssim(x, x)) == pytest.approx(1.0, abs=1e-6)
+    y = _rand((24, 20, 3), seed=1)
+    assert float(metrics.ssim(x, y)) == pytest.approx(float(metrics.ssim(y, x)), abs=1e-7)
+    assert float(metrics.ssim(x, y)) < 0.2
+    # a constant shift keeps the structure term, lowers the luminance term only
+    shifted = np.clip(x * 0.5 + 0.2, 0, 1)
+    base = np.clip(x * 0.5 + 0.1, 0, 1)
+    s = float(metrics.ssim(base, shifted))
+    assert 0.8 < s < 1.0
+
+
+def _ssim_numpy(a, b):
+    """Independent float64 SSIM: 2D Gaussian window by scipy.ndimage, zero padding."""
+    x = np.arange(11) - 5.0
+    g = np.exp(-x ** 2 / (2 * 1.5 ** 2))
+    g /= g.sum()
+    w2 = np.outer(g, g)
+    out = []
+    for c in range(a.shape[-1]):
+        p, q = a[..., c].astype(np.float64), b[..., c].astype(np.float64)
+        f = lambda z: ndimage.correlate(z, w2, mode="constant", cval=0.0)  # noqa: E731
+        mp, mq = f(p), f(q)
+        vp, vq, cpq = f(p * p) - mp ** 2, f(q * q) - mq ** 2, f(p * q) - mp * mq
+        c1, c2 = 0.01 ** 2, 0.03 ** 2
+        out.append(((2 * mp * mq + c1) * (2 * cpq + c2))
+                   / ((mp ** 2 + mq ** 2 + c1) * (vp + vq + c2)))
+    return float(np.mean(np.stack(out, -1)))
+
+
+@pytest.mark.parametrize("shape", [(32, 32, 3), (23, 40, 3), (16, 16, 1)])
+def test_ssim_matches_numpy_reference(shape):
+    a = _rand(shape, 2)
+    b = np.clip(a + 0.15 * _rand(shape, 3) - 0.05, 0, 1).astype(np.float32)
+    assert float(metrics.ssim(a, b)) == pytest.approx(_ssim_numpy(a, b), abs=1e-4)
+    c = _rand(shape, 4)
+    assert float(metrics.ssim(a, c)) == pytest.approx(_ssim_numpy(a, c), abs=1e-4)
+
+
+def test_jit_and_gradients():
+    a = jnp.asarray(_rand((16, 16, 3), 5))
+    b = jnp.asarray(_rand((16, 16, 3), 6))
+    f = jax.jit(lambda x: 1.0 - metrics.ssim(x, b))
+    assert float(f(a)) == pytest.approx(1.0 - float(metrics.ssim(a, b)), abs=1e-6)
+    g = jax.grad(lambda x: 1.0 - metrics.ssim(x, b))(a)
+    assert g.shape == a.shape and bool(jnp.all(jnp.isfinite(g)))
+    # finite difference along a random direction
+    d = jnp.asarray(_rand((16, 16, 3), 7) - 0.5)
+    eps = 1e-2
+    fd = (f(a + eps * d) - f(a - eps * d)) / (2 * eps)
+    assert float(jnp.vdot(g, d)) == pytest.approx(float(fd), rel=2e-2, abs=1e-4)
+    gp = jax.grad(lambda x: -metrics.psnr(x, b))(a)
+    assert bool(jnp.all(jnp.isfinite(gp)))
+    assert float(jax.jit(metrics.masked_psnr)(a, b, jnp.ones((16, 16)))) == pytest.approx(
+        float(metrics.psnr(a, b)), abs=1e-4)
+
+
+def test_lpips_optional():
+    a = _rand((64, 64, 3), 8)
+    if metrics.lpips_available():
+        assert metrics.lpips(a, a) == pytest.approx(0.0, abs=1e-4)
+    else:
+        with pytest.raises(metrics.LPIPSUnavailable, match="not available"):
+            metrics.lpips(a, a)
