@@ -1,0 +1,503 @@
+"""Appearance fine-tuning of a (reduced) scene by differentiable rendering (ALGORITHM.md §5).
+
+`refine(scene, targets, cameras, config)` runs optax Adam on the loss
+0.8 * L1 + 0.2 * (1 - SSIM) against target images, with per-parameter learning rates (SH dc
+2.5e-3, SH rest 1.25e-4, opacity logits 2.5e-2; with `train_geometry` also log-scales 5e-3,
+quaternions 1e-3 and means 1.6e-6 x the camera extent). Geometry is frozen by default: each
+camera is projected and binned once (`splat.prepare`) and the one jitted step only
+re-composites colour and opacity, so it compiles once for the whole run.
+
+Targets come from photographs (`load_image_views`: NeRF-synthetic transforms + RGBA PNGs,
+INRIA cameras.json + an image folder, COLMAP with images) or from renders of the full scene,
+the teacher (`teacher_views`, data-free distillation). Nothing here prints; pass `progress`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Sequence
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ghap_jax import metrics, splat
+from ghap_jax.cameras import Camera, CameraFormatError, CameraSet, load_cameras, resize
+from ghap_jax.scene import Scene
+
+Array = Any
+
+APPEARANCE = ("sh_dc", "sh_rest", "opacity_logits")
+GEOMETRY = ("means", "log_scales", "quats")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Fine-tuning settings (frozen, hashable).
+
+    Attributes:
+      steps: optimisation steps (one camera per step).
+      lr_sh_dc, lr_sh_rest, lr_opacity: Adam learning rates of the appearance parameters.
+      train_geometry: also train means, log-scales and quaternions (the released code does).
+      lr_means: position learning rate per unit of camera extent (x extent).
+      lr_scales, lr_quats: learning rates of log-scales and quaternions.
+      dssim_weight: lambda in (1 - lambda) L1 + lambda (1 - SSIM).
+      downscale: integer factor by which targets (area average) and cameras are shrunk.
+      eval_every: held-out PSNR every this many steps (and before the first and after the
+        last step); 0: only before and after.
+      background: (3,) RGB composited behind the scene (must match the targets').
+      seed: PRNG seed of the camera order when `refine` gets no key.
+      render: renderer settings of the training renders ("max" footprint: bins stay valid
+        while opacities change).
+    """
+
+    steps: int = 1000
+    lr_sh_dc: float = 2.5e-3
+    lr_sh_rest: float = 1.25e-4
+    lr_opacity: float = 2.5e-2
+    train_geometry: bool = False
+    lr_means: float = 1.6e-6
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    dssim_weight: float = 0.2
+    downscale: int = 1
+    eval_every: int = 100
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seed: int = 0
+    render: splat.RenderConfig = splat.FINETUNE_CONFIG
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.steps}")
+        if int(self.downscale) != self.downscale or self.downscale < 1:
+            raise ValueError(f"downscale must be a positive integer, got {self.downscale}")
+        if not 0.0 <= self.dssim_weight <= 1.0:
+            raise ValueError(f"dssim_weight must be in [0, 1], got {self.dssim_weight}")
+
+
+class Views(NamedTuple):
+    """Target images with their cameras.
+
+    Attributes:
+      images: (m, H, W, 3) float32 in [0, 1], background composited.
+      cameras: m cameras of size W x H.
+      alphas: (m, H, W) float32 coverage of each target (photo alpha or teacher opacity),
+        or None where unknown (masked PSNR then equals full-frame PSNR).
+      names: m view names.
+    """
+
+    images: np.ndarray
+    cameras: tuple[Camera, ...]
+    alphas: np.ndarray | None = None
+    names: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+
+class RefineHistory(NamedTuple):
+    """What a fine-tuning run did.
+
+    Attributes:
+      loss: (steps,) training loss of each step.
+      cameras: (steps,) index of the training camera of each step.
+      eval_steps: (e,) steps after which held-out views were scored (0 = before training).
+      eval_psnr: (e,) mean held-out PSNR at those steps (empty without held-out views).
+      seconds: wall time of the loop (compilation included).
+      prepare_seconds: wall time of projecting and binning the training cameras.
+      traces: times the training step was traced (1 for frozen geometry).
+    """
+
+    loss: np.ndarray
+    cameras: np.ndarray
+    eval_steps: np.ndarray
+    eval_psnr: np.ndarray
+    seconds: float
+    prepare_seconds: float
+    traces: int
+
+
+# --------------------------------------------------------------------------- images
+
+def downscale_images(images: Array, factor: int) -> np.ndarray:
+    """Area-average (..., H, W, C) images by an integer factor (H, W cropped to multiples)."""
+    images = np.asarray(images, np.float32)
+    if factor == 1:
+        return images
+    h, w = images.shape[-3] // factor, images.shape[-2] // factor
+    cropped = images[..., : h * factor, : w * factor, :]
+    shape = cropped.shape[:-3] + (h, factor, w, factor, cropped.shape[-1])
+    return cropped.reshape(shape).mean(axis=(-4, -2))
+
+
+def downscale_views(views: Views, factor: int) -> Views:
+    """`views` at 1/factor resolution (targets area-averaged, cameras resized to match)."""
+    if factor == 1:
+        return views
+    images = downscale_images(views.images, factor)
+    h, w = images.shape[1:3]
+    alphas = None if views.alphas is None else downscale_images(views.alphas[..., None],
+                                                                factor)[..., 0]
+    cams = tuple(_resize_exact(c, w, h, factor) for c in views.cameras)
+    return Views(images, cams, alphas, views.names)
+
+
+def _resize_exact(camera: Camera, width: int, height: int, factor: int) -> Camera:
+    # cropping to a multiple of `factor` keeps the pixel grid: intrinsics scale by 1/factor
+    return resize(camera, camera.width / factor, camera.height / factor).replace(
+        width=int(width), height=int(height))
+
+
+def read_image(path: str | Path, background: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """An image file as (H, W, 3) float32 RGB composited on `background`, and (H, W) alpha.
+
+    Images without alpha get alpha 1 everywhere.
+    """
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - pillow is a dependency
+        raise CameraFormatError("reading images needs pillow (pip install pillow)") from None
+    try:
+        with Image.open(path) as img:
+            img = img.convert("RGBA") if ("A" in img.getbands() or img.mode == "P") \
+                else img.convert("RGB")
+            data = np.asarray(img, np.float32) / 255.0
+    except (OSError, ValueError) as exc:
+        raise CameraFormatError(f"{path}: cannot read the image ({exc})") from None
+    if data.shape[-1] == 4:
+        rgb, alpha = data[..., :3], data[..., 3]
+    else:
+        rgb, alpha = data, np.ones(data.shape[:2], np.float32)
+    bg = np.asarray(background, np.float32).reshape(1, 1, 3)
+    return rgb * alpha[..., None] + bg * (1.0 - alpha[..., None]), alpha
+
+
+def _find_image(folder: Path, name: str) -> Path | None:
+    for cand in (folder / name, *(folder / f"{Path(name).stem}{s}" for s in IMAGE_SUFFIXES)):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def load_image_views(path: str | Path, *, images: str | Path | None = None,
+                     background: Sequence[float] = (0.0, 0.0, 0.0), downscale: int = 1,
+                     limit: int | None = None, every: int = 1) -> Views:
+    """Photographs with their cameras, downscaled on load.
+
+    Args:
+      path: a NeRF `transforms_*.json`, an INRIA `cameras.json`, a COLMAP folder, or a folder
+        holding one (see `cameras.load_cameras`).
+      images: image folder for formats without image paths (INRIA cameras.json: default the
+        `images/` folder beside the json, else the json's folder).
+      background: RGB composited under transparent pixels (NeRF-synthetic RGBA).
+      downscale: integer area-average factor applied while loading.
+      limit: keep at most this many views (after `every`).
+      every: keep every `every`-th view.
+
+    Raises:
+      CameraFormatError: unreadable cameras or a missing/unreadable image.
+    """
+    rig: CameraSet = load_cameras(path)
+    base = Path(path)
+    folder = Path(images) if images is not None else None
+    if folder is None:
+        root = base.parent if base.is_file() else base
+        folder = root / "images" if (root / "images").is_dir() else root
+    keep = list(range(0, len(rig), every))[:limit]
+    if not keep:
+        raise CameraFormatError(f"{path}: no views")
+    imgs, alphas, cams = [], [], []
+    for i in keep:
+        img_path = rig.image_paths[i]
+        if img_path is None or not Path(img_path).is_file():
+            img_path = _find_image(folder, rig.names[i])
+        if img_path is None:
+            raise CameraFormatError(f"{path}: no image found for view {rig.names[i]!r} "
+                                    f"(looked in {folder})")
+        rgb, alpha = read_image(img_path, background)
+        cam = rig.cameras[i]
+        if rgb.shape[:2] != (cam.height, cam.width):
+            cam = resize(cam, rgb.shape[1], rgb.shape[0])
+        view = downscale_views(Views(rgb[None], (cam,), alpha[None], (rig.names[i],)),
+                               downscale)
+        imgs.append(view.images[0])
+        alphas.append(view.alphas[0])
+        cams.append(view.cameras[0])
+    sizes = {im.shape for im in imgs}
+    if len(sizes) != 1:
+        raise CameraFormatError(f"{path}: images of different sizes {sorted(sizes)}")
+    return Views(np.stack(imgs), tuple(cams), np.stack(alphas),
+                 tuple(rig.names[i] for i in keep))
+
+
+# --------------------------------------------------------------------------- teacher targets
+
+def teacher_views(teacher: Scene, cameras: Sequence[Camera], *,
+                  background: Sequence[float] = (0.0, 0.0, 0.0),
+                  config: splat.RenderConfig = splat.RenderConfig(),
+                  names: Sequence[str] | None = None) -> Views:
+    """Renders of the full scene (the teacher), made once: data-free targets.
+
+    Args:
+      teacher: the original scene.
+      cameras: cameras of one size.
+      background: (3,) RGB.
+      config: renderer settings.
+      names: view names (default the indices).
+
+    Returns:
+      `Views` with the teacher's images and alphas.
+    """
+    cameras = tuple(cameras)
+    images, alphas = render_all(teacher, cameras, background=background, config=config)
+    names = tuple(names) if names is not None else tuple(f"{i:05d}" for i in range(len(cameras)))
+    return Views(images, cameras, alphas, names)
+
+
+def render_all(scene: Scene, cameras: Sequence[Camera], *,
+               background: Sequence[float] = (0.0, 0.0, 0.0),
+               config: splat.RenderConfig = splat.RenderConfig()
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(m, H, W, 3) images and (m, H, W) alphas of `scene` from same-size cameras."""
+    cameras = list(cameras)
+    capacity = splat.estimate_capacity(scene, cameras, config)
+    images, alphas = [], []
+    for cam in cameras:
+        out, capacity = splat.render_with_capacity(scene, cam, background=background,
+                                                   config=config, capacity=capacity)
+        images.append(np.asarray(out.image, np.float32))
+        alphas.append(np.asarray(out.alpha, np.float32))
+    return np.stack(images), np.stack(alphas)
+
+
+# --------------------------------------------------------------------------- evaluation
+
+class Scores(NamedTuple):
+    """Mean scores over views (PSNR in dB; LPIPS None when not computed/available)."""
+
+    psnr: float
+    psnr_masked: float
+    ssim: float
+    lpips: float | None = None
+
+    def as_dict(self) -> dict:
+        return {k: (None if v is None else round(float(v), 4)) for k, v in self._asdict().items()}
+
+
+@jax.jit
+def _image_scores(image, target, alpha):
+    mask = alpha > 0.5
+    return (metrics.psnr(image, target), metrics.masked_psnr(image, target, mask),
+            metrics.ssim(image, target))
+
+
+def score_images(images: Array, targets: Views, *, with_lpips: bool = False) -> Scores:
+    """Mean PSNR, masked PSNR (target alpha > 0.5), SSIM (and LPIPS) of rendered images.
+
+    Args:
+      images: (m, H, W, 3) renders of the views of `targets`.
+      targets: the reference views.
+      with_lpips: also LPIPS (raises `metrics.LPIPSUnavailable` without the package).
+    """
+    chex.assert_shape(images, targets.images.shape)
+    alphas = targets.alphas if targets.alphas is not None else np.ones(
+        targets.images.shape[:3], np.float32)
+    vals = np.array([[float(v) for v in _image_scores(img, tgt, a)]
+                     for img, tgt, a in zip(images, targets.images, alphas)])
+    lp = None
+    if with_lpips:
+        lp = float(np.mean([metrics.lpips(img, tgt) for img, tgt in zip(images,
+                                                                         targets.images)]))
+    masked = vals[:, 1][np.isfinite(vals[:, 1])]
+    return Scores(psnr=float(np.mean(vals[:, 0])),
+                  psnr_masked=float(np.mean(masked)) if masked.size else float("nan"),
+                  ssim=float(np.mean(vals[:, 2])), lpips=lp)
+
+
+def evaluate(scene: Scene, views: Views, *, background: Sequence[float] = (0.0, 0.0, 0.0),
+             config: splat.RenderConfig = splat.RenderConfig(),
+             with_lpips: bool = False) -> Scores:
+    """Render `scene` from the cameras of `views` and score it against their images."""
+    images, _ = render_all(scene, views.cameras, background=background, config=config)
+    return score_images(images, views, with_lpips=with_lpips)
+
+
+# --------------------------------------------------------------------------- the step
+
+@dataclasses.dataclass(frozen=True)
+class _Spec:
+    """Static part of the training step (hashable)."""
+
+    lrs: tuple[tuple[str, float], ...]
+    dssim_weight: float
+    render: splat.RenderConfig
+    capacity: splat.Capacity | None  # None: frozen geometry (views are `Prepared`)
+
+
+def _optimizer(lrs: tuple[tuple[str, float], ...]) -> optax.GradientTransformation:
+    """Adam (eps 1e-15, as in 3DGS) with one learning rate per parameter name."""
+    return optax.multi_transform({name: optax.adam(lr, eps=1e-15) for name, lr in lrs},
+                                 {name: name for name, _ in lrs})
+
+
+def _render_params(params: dict, view, background, spec: _Spec):
+    """(image (H, W, 3), needed (2,)) of trainable `params` from one view."""
+    if spec.capacity is None:
+        out = splat.render_prepared(view, params["sh_dc"], params["sh_rest"],
+                                    params["opacity_logits"], background=background,
+                                    config=spec.render)
+        return out.image, jnp.zeros(2, jnp.int32)
+    scene = Scene(**params)
+    out, needed = splat.render_jit(scene, view, background, spec.capacity, spec.render)
+    return out.image, needed
+
+
+def loss_fn(image: Array, target: Array, dssim_weight: float = 0.2) -> jax.Array:
+    """(1 - w) * L1 + w * (1 - SSIM) of (H, W, 3) images."""
+    l1 = jnp.mean(jnp.abs(image - target))
+    return (1.0 - dssim_weight) * l1 + dssim_weight * (1.0 - metrics.ssim(image, target))
+
+
+_TRACES = [0]
+
+
+def train_step(params: dict, opt_state, view, target: Array, background: Array, spec: _Spec):
+    """One Adam step on one view: (params, opt_state, loss, needed). Pure; jit with spec static.
+
+    Args:
+      params: name -> array of the trained parameters (see `APPEARANCE`, `GEOMETRY`).
+      opt_state: the optax state for `params`.
+      view: a `splat.Prepared` (frozen geometry) or a `Camera` (geometry trained).
+      target: (H, W, 3) target image.
+      background: (3,) RGB.
+      spec: static settings.
+    """
+    _TRACES[0] += 1  # Python side effect: runs once per trace, never per call
+    chex.assert_rank(target, 3)
+
+    def objective(p):
+        image, needed = _render_params(p, view, background, spec)
+        return loss_fn(image, target, spec.dssim_weight), needed
+
+    (loss, needed), grads = jax.value_and_grad(objective, has_aux=True)(params)
+    updates, opt_state = _optimizer(spec.lrs).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss, needed
+
+
+_train_step = jax.jit(train_step, static_argnames=("spec",))
+
+
+def camera_extent(cameras: Sequence[Camera]) -> float:
+    """1.1 x the largest distance of a camera centre from their mean (INRIA's extent)."""
+    centres = np.stack([np.asarray(c.centre) for c in cameras])
+    return 1.1 * float(np.linalg.norm(centres - centres.mean(0), axis=1).max()) or 1.0
+
+
+def camera_order(key: jax.Array, num_cameras: int, steps: int) -> np.ndarray:
+    """(steps,) camera indices: shuffled epochs, each camera once per epoch."""
+    epochs = max(1, math.ceil(steps / max(num_cameras, 1)))
+    keys = jax.random.split(key, epochs)
+    order = np.concatenate([np.asarray(jax.random.permutation(k, num_cameras)) for k in keys])
+    return order[:steps].astype(np.int32)
+
+
+def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
+           config: RefineConfig = RefineConfig(), *, heldout: Views | None = None,
+           key: jax.Array | None = None,
+           progress: Callable[[int, int, float, float | None], None] | None = None
+           ) -> tuple[Scene, RefineHistory]:
+    """Fine-tune colour and opacity (and geometry if configured) against target images.
+
+    Args:
+      scene: the scene to refine (n Gaussians).
+      targets: (m, H, W, 3) target images in [0, 1], background `config.background`.
+      cameras: the m cameras of the targets (size W x H).
+      config: settings.
+      heldout: views never trained on, scored every `config.eval_every` steps.
+      key: PRNG key of the camera order (default `jax.random.PRNGKey(config.seed)`).
+      progress: called after each step as progress(step, total, loss, last held-out PSNR).
+
+    Returns:
+      (refined scene, `RefineHistory`). With frozen geometry the means, log-scales,
+      quaternions and extras are the input's arrays, untouched.
+    """
+    cameras = tuple(cameras)
+    targets = np.asarray(targets, np.float32)
+    chex.assert_rank(targets, 4)
+    if targets.shape[0] != len(cameras) or not cameras:
+        raise ValueError(f"{targets.shape[0]} targets for {len(cameras)} cameras")
+    train = downscale_views(Views(targets, cameras), config.downscale)
+    if heldout is not None:
+        heldout = downscale_views(heldout, config.downscale)
+    key = jax.random.PRNGKey(config.seed) if key is None else key
+    background = jnp.asarray(config.background, jnp.float32)
+    chex.assert_shape(train.images, (len(cameras), train.cameras[0].height,
+                                     train.cameras[0].width, 3))
+
+    lrs = {"sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest,
+           "opacity_logits": config.lr_opacity}
+    names = APPEARANCE
+    t0 = time.perf_counter()
+    if config.train_geometry:
+        names = APPEARANCE + GEOMETRY
+        lrs.update(means=config.lr_means * camera_extent(train.cameras),
+                   log_scales=config.lr_scales, quats=config.lr_quats)
+        capacity = splat.estimate_capacity(scene, train.cameras, config.render)
+        views: list = list(train.cameras)
+    else:
+        capacity = None
+        views, _ = splat.prepare_cameras(scene, train.cameras, config=config.render)
+    prepare_seconds = time.perf_counter() - t0
+
+    params = {k: jnp.asarray(getattr(scene, k), jnp.float32) for k in names}
+    lr_spec = tuple((k, float(lrs[k])) for k in names)
+    spec = _Spec(lr_spec, float(config.dssim_weight), config.render, capacity)
+    opt_state = _optimizer(lr_spec).init(params)
+    order = camera_order(key, len(views), config.steps)
+    target_dev = [jnp.asarray(t) for t in train.images]
+
+    def current() -> Scene:
+        return scene.replace(**{k: np.asarray(v) for k, v in params.items()})
+
+    eval_steps, eval_psnr = [], []
+
+    def score(step: int) -> float | None:
+        if heldout is None or len(heldout) == 0:
+            return None
+        value = evaluate(current(), heldout, background=config.background).psnr
+        eval_steps.append(step)
+        eval_psnr.append(value)
+        return value
+
+    last_psnr = score(0)
+    losses = np.zeros(config.steps, np.float32)
+    traces0 = _TRACES[0]
+    t1 = time.perf_counter()
+    for step, cam in enumerate(order, start=1):
+        new_params, new_state, loss, needed = _train_step(
+            params, opt_state, views[cam], target_dev[cam], background, spec)
+        if spec.capacity is not None and not splat.fits(needed, spec.capacity):
+            # geometry moved so far that this camera overflowed (that step missed a few
+            # contributions): grow the capacity for the next steps (recompiles once)
+            spec = dataclasses.replace(spec, capacity=splat.capacity_for(
+                np.maximum(np.asarray(needed), [spec.capacity.intersections,
+                                                spec.capacity.chunks]), config.render))
+        params, opt_state = new_params, new_state
+        losses[step - 1] = float(loss)
+        if config.eval_every and step % config.eval_every == 0 and step != config.steps:
+            last_psnr = score(step)
+        if progress is not None:
+            progress(step, config.steps, float(loss), last_psnr)
+    if config.steps:
+        last_psnr = score(config.steps)
+    seconds = time.perf_counter() - t1
+    history = RefineHistory(loss=losses, cameras=order, eval_steps=np.asarray(eval_steps),
+                            eval_psnr=np.asarray(eval_psnr, np.float64), seconds=seconds,
+                            prepare_seconds=prepare_seconds, traces=_TRACES[0] - traces0)
+    return current(), history
