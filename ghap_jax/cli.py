@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -132,25 +133,35 @@ def _reduce_config(args: argparse.Namespace):
         raise UsageError(str(err)) from None
 
 
-def cmd_reduce(args: argparse.Namespace) -> int:
-    from ghap_jax.io import write_scene
-    from ghap_jax.reduce import target_count
-
-    inp, out = Path(args.input), Path(args.output)
+def _check_amount(args: argparse.Namespace) -> None:
     if args.ratio is not None and not 0.0 < args.ratio < 1.0:
         raise UsageError(f"ratio must be strictly between 0 and 1, got {args.ratio}")
     if args.count is not None and args.count < 1:
         raise UsageError(f"count must be at least 1, got {args.count}")
+
+
+def _reduce_scene(args: argparse.Namespace, scene, inp: Path, config):
+    """Reduce `scene` by the parsed --ratio/--count with a progress bar: (scene, info)."""
+    from ghap_jax.reduce import target_count
+
+    try:
+        count = target_count(scene.count, args.ratio, args.count)
+    except ValueError as err:
+        raise UsageError(f"{inp}: {err}") from None
+    return _reduce_with_progress(scene, config, count=count)
+
+
+def cmd_reduce(args: argparse.Namespace) -> int:
+    from ghap_jax.io import write_scene
+
+    inp, out = Path(args.input), Path(args.output)
+    _check_amount(args)
     _check_output(inp, out, args.force)
     config = _reduce_config(args)
     t0 = time.perf_counter()
     scene = _read(args.input)
     t_read = time.perf_counter() - t0
-    try:
-        count = target_count(scene.count, args.ratio, args.count)
-    except ValueError as err:
-        raise UsageError(f"{inp}: {err}") from None
-    reduced, info = _reduce_with_progress(scene, config, count=count)
+    reduced, info = _reduce_scene(args, scene, inp, config)
     t1 = time.perf_counter()
     write_scene(reduced, out)
     t_write = time.perf_counter() - t1
@@ -208,6 +219,297 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+# --------------------------------------------------------------------------- refine, compact, eval
+
+DEFAULT_VIEWS = 48        # data-free teacher views for training
+DEFAULT_HELDOUT = 12      # held-out views (never trained on)
+DEFAULT_RESOLUTION = 256  # orbit image size (before --downscale)
+DEFAULT_STEPS = 1500
+COMPACT_STEPS = 1500
+
+
+def _parse_rgb(text: str) -> tuple[float, float, float]:
+    try:
+        rgb = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3 or not all(0.0 <= v <= 1.0 for v in rgb):
+        raise argparse.ArgumentTypeError(f"expected R,G,B in [0, 1], got {text!r}")
+    return rgb  # type: ignore[return-value]
+
+
+def _add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool = True) -> None:
+    """Image size, background and held-out options shared by refine, compact and eval."""
+    p.add_argument("--resolution", type=_positive_int, default=DEFAULT_RESOLUTION,
+                   help=f"orbit image size in pixels before --downscale "
+                        f"(default {DEFAULT_RESOLUTION})")
+    p.add_argument("--downscale", type=_positive_int, default=1,
+                   help="shrink images and cameras by this integer factor (default 1)")
+    p.add_argument("--background", type=_parse_rgb, default=(0.0, 0.0, 0.0), metavar="R,G,B",
+                   help="background composited behind scenes and transparent photos "
+                        "(default 0,0,0; NeRF-synthetic uses 1,1,1)")
+    if training:
+        p.add_argument("--heldout", type=_positive_int, default=DEFAULT_HELDOUT,
+                       help=f"held-out views scored before/after (default {DEFAULT_HELDOUT})")
+        p.add_argument("--eval-every", type=int, default=0,
+                       help="also score held-out views every K steps (default: only "
+                            "before and after)")
+        p.add_argument("--train-geometry", action="store_true",
+                       help="also train means, scales and rotations (default: frozen)")
+        if seed:
+            p.add_argument("--seed", type=int, default=None, help="camera rig and order seed")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _split_dataset(path: Path) -> tuple[Path, Path | None]:
+    """(training cameras file/folder, held-out file or None) of an image dataset."""
+    if path.is_dir() and (path / "transforms_train.json").is_file():
+        test = path / "transforms_test.json"
+        return path / "transforms_train.json", (test if test.is_file() else None)
+    if path.is_file() and path.name == "transforms_train.json":
+        test = path.with_name("transforms_test.json")
+        return path, (test if test.is_file() else None)
+    return path, None
+
+
+def _image_views(dataset: str, args: argparse.Namespace, limit: int | None, heldout: int):
+    """(training Views, held-out Views) from photographs.
+
+    NeRF folders use the test split as held-out views; other datasets hold out every 8th
+    view (the LLFF convention) and train on the rest.
+    """
+    from ghap_jax.refine import Views, load_image_views
+
+    train_src, test_src = _split_dataset(Path(dataset))
+    load = dict(background=args.background, downscale=args.downscale)
+    if test_src is not None:
+        train = load_image_views(train_src, limit=limit, **load)
+        held = load_image_views(test_src, limit=heldout, **load)
+        return train, held
+    every = load_image_views(train_src, **load)
+    idx = list(range(len(every)))
+    held_idx = idx[::8][:heldout]
+    train_idx = [i for i in idx if i not in held_idx][:limit]
+    if not train_idx:
+        raise UsageError(f"{dataset}: too few views to hold some out")
+
+    def pick(rows):
+        return Views(every.images[rows], tuple(every.cameras[i] for i in rows),
+                     every.alphas[rows], tuple(every.names[i] for i in rows))
+
+    return pick(train_idx), pick(held_idx)
+
+
+def _orbit(scene, n: int, args: argparse.Namespace, seed: int):
+    from ghap_jax.cameras import orbit_cameras
+
+    size = max(1, args.resolution // args.downscale)
+    return orbit_cameras(scene, n, size, size, seed=seed)
+
+
+def _teacher_views(teacher, args: argparse.Namespace, views: int, heldout: int, seed: int):
+    """(training Views, held-out Views): renders of the teacher from two distinct orbit rigs."""
+    from ghap_jax.refine import teacher_views
+
+    rigs = [_orbit(teacher, n, args, seed + k) for k, n in ((0, views), (1, heldout))]
+    return tuple(teacher_views(teacher, rig.cameras, background=args.background,
+                               names=rig.names) for rig in rigs)
+
+
+def _scores(scene, views, background) -> dict:
+    from ghap_jax import metrics
+    from ghap_jax.refine import evaluate
+
+    scores = evaluate(scene, views, background=background,
+                      with_lpips=metrics.lpips_available())
+    return {k: (round(v, 4) if v is not None and math.isfinite(v) else None)
+            for k, v in scores._asdict().items()}
+
+
+def _refine_with_progress(scene, train, heldout, config):
+    """`ghap_jax.refine.refine` with a step progress bar (loss, held-out PSNR) on stderr."""
+    from tqdm import tqdm
+
+    from ghap_jax.refine import refine
+
+    with tqdm(total=config.steps, desc="refining", unit="step", leave=False, file=sys.stderr,
+              disable=not sys.stderr.isatty()) as bar:
+        def progress(step: int, total: int, loss: float, psnr) -> None:
+            bar.update(step - bar.n)
+            if step % 10 == 0 or step == total:
+                bar.set_postfix(loss=f"{loss:.4f}",
+                                psnr="-" if psnr is None else f"{psnr:.2f}", refresh=False)
+
+        return refine(scene, train.images, train.cameras, config, heldout=heldout,
+                      progress=progress)
+
+
+def _refine_config(args: argparse.Namespace, steps: int):
+    from ghap_jax.refine import RefineConfig
+
+    try:
+        return RefineConfig(steps=steps, train_geometry=args.train_geometry,
+                            eval_every=max(args.eval_every, 0), background=args.background,
+                            seed=args.seed or 0)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _refine_stage(scene, train, heldout, args, steps: int) -> tuple:
+    """Score, refine, score again: (refined scene, history, report fields)."""
+    before = _scores(scene, heldout, args.background)
+    config = _refine_config(args, steps)
+    refined, history = _refine_with_progress(
+        scene, train, heldout=heldout if config.eval_every else None, config=config)
+    after = _scores(refined, heldout, args.background)
+    fields = {
+        "steps": steps, "train_views": len(train), "heldout_views": len(heldout),
+        "resolution": [train.cameras[0].width, train.cameras[0].height],
+        "background": list(args.background), "train_geometry": args.train_geometry,
+        "refine_seconds": round(history.seconds + history.prepare_seconds, 3),
+        "loss_first": round(float(history.loss[:10].mean()), 5) if steps else None,
+        "loss_last": round(float(history.loss[-10:].mean()), 5) if steps else None,
+        "before": before, "after": after,
+    }
+    return refined, history, fields
+
+
+def _print_scores(report: dict) -> None:
+    def line(s: dict) -> str:
+        text = f"PSNR {s['psnr']} dB (masked {s['psnr_masked']}), SSIM {s['ssim']}"
+        return text + (f", LPIPS {s['lpips']}" if s.get("lpips") is not None else "")
+
+    if "before" in report:
+        print(f"held-out ({report['heldout_views']} views, {report['resolution'][0]}x"
+              f"{report['resolution'][1]}, background {report['background']}):")
+        print(f"  before refinement: {line(report['before'])}")
+        print(f"  after  refinement: {line(report['after'])}")
+    else:
+        print(f"{report['views']} views, {report['resolution'][0]}x{report['resolution'][1]}, "
+              f"background {report['background']}: {line(report['scores'])}")
+    if not report.get("lpips_available", True):
+        from ghap_jax.metrics import LPIPS_MISSING
+        print(f"  ({LPIPS_MISSING})")
+
+
+def _targets(args: argparse.Namespace, teacher) -> tuple:
+    """Training and held-out views from --images or from the teacher scene."""
+    seed = args.seed or 0
+    if getattr(args, "images", None):
+        return _image_views(args.images, args, args.views, args.heldout)
+    return _teacher_views(teacher, args, args.views or DEFAULT_VIEWS, args.heldout, seed)
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    from ghap_jax.io import write_scene
+    from ghap_jax.metrics import lpips_available
+
+    inp, out = Path(args.input), Path(args.output)
+    _check_output(inp, out, args.force)
+    t0 = time.perf_counter()
+    scene = _read(args.input)
+    teacher = _read(args.teacher) if args.teacher else None
+    train, heldout = _targets(args, teacher)
+    t_targets = time.perf_counter() - t0
+    refined, _, fields = _refine_stage(scene, train, heldout, args, args.steps)
+    write_scene(refined, out)
+    report = {"input": str(inp), "output": str(out), "count": scene.count,
+              "targets": "images" if args.images else "teacher",
+              "targets_seconds": round(t_targets, 3), **fields,
+              "seconds": round(time.perf_counter() - t0, 3),
+              "lpips_available": lpips_available()}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"{inp} -> {out}: {scene.count:,} Gaussians refined for {args.steps} steps on "
+              f"{len(train)} {report['targets']} views in {fields['refine_seconds']:.1f} s")
+        _print_scores(report)
+    return EXIT_OK
+
+
+def cmd_compact(args: argparse.Namespace) -> int:
+    from ghap_jax.io import write_scene
+    from ghap_jax.metrics import lpips_available
+
+    inp, out = Path(args.input), Path(args.output)
+    _check_amount(args)
+    _check_output(inp, out, args.force)
+    config = _reduce_config(args)
+    t0 = time.perf_counter()
+    scene = _read(args.input)
+    reduced, info = _reduce_scene(args, scene, inp, config)
+    t_reduce = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    args.views = None if args.images else args.teacher_views
+    train, heldout = _targets(args, scene)
+    t_targets = time.perf_counter() - t1
+    refined, _, fields = _refine_stage(reduced, train, heldout, args, args.steps)
+    write_scene(refined, out)
+    report = {"input": str(inp), "output": str(out), "input_count": info.input_count,
+              "output_count": info.output_count, "reduce_seconds": round(t_reduce, 3),
+              "targets": "images" if args.images else "teacher",
+              "targets_seconds": round(t_targets, 3), **fields,
+              "seconds": round(time.perf_counter() - t0, 3),
+              "lpips_available": lpips_available()}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
+              f"reduction {t_reduce:.1f} s, targets {t_targets:.1f} s, refinement "
+              f"{fields['refine_seconds']:.1f} s ({args.steps} steps on {len(train)} views)")
+        _print_scores(report)
+    return EXIT_OK
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from ghap_jax.cameras import load_cameras
+    from ghap_jax.metrics import lpips_available
+    from ghap_jax.refine import teacher_views
+
+    if args.images and (args.cameras or args.orbit):
+        raise UsageError("--cameras/--orbit go with --reference (--images has its cameras)")
+    t0 = time.perf_counter()
+    scene = _read(args.scene)
+    if args.images:
+        train_src, test_src = _split_dataset(Path(args.images))
+        from ghap_jax.refine import load_image_views
+
+        views = load_image_views(test_src or train_src, background=args.background,
+                                 downscale=args.downscale)
+    else:
+        reference = _read(args.reference)
+        if args.cameras:
+            rig = load_cameras(args.cameras)
+            size = args.resolution // args.downscale
+            cams = [_fit_width(c, size) for c in rig.cameras]
+            names = rig.names
+        else:
+            rig = _orbit(reference, args.orbit or 24, args, args.seed)
+            cams, names = rig.cameras, rig.names
+        views = teacher_views(reference, cams, background=args.background, names=names)
+    scores = _scores(scene, views, args.background)
+    report = {"scene": str(args.scene),
+              "reference": str(args.images or args.reference),
+              "views": len(views), "resolution": [views.cameras[0].width,
+                                                  views.cameras[0].height],
+              "background": list(args.background), "scores": scores,
+              "lpips_available": lpips_available(),
+              "seconds": round(time.perf_counter() - t0, 3)}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"{args.scene} against {report['reference']}:")
+        _print_scores(report)
+    return EXIT_OK
+
+
+def _fit_width(camera, width: int):
+    from ghap_jax.cameras import resize
+
+    height = max(1, round(camera.height * width / camera.width))
+    return resize(camera, width, height)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line and exit code 2, as documented
         raise UsageError(f"{self.prog}: {message}")
@@ -220,19 +522,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="ghap-jax", description="Compact 3D Gaussian Splatting scenes with "
-                     "GHAP (optimal-transport Gaussian mixture reduction).")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    info = sub.add_parser("info", help="describe a scene file")
-    info.add_argument("scene")
-    info.add_argument("--json", action="store_true", help="print one JSON object")
-    info.set_defaults(run=cmd_info)
-
-    red = sub.add_parser("reduce", help="reduce a scene to fewer Gaussians")
-    red.add_argument("input")
-    red.add_argument("output", help="output .ply (never the input; see --force)")
+def _add_reduce_options(red: argparse.ArgumentParser) -> None:
+    """The reduction's options (shared by `reduce` and `compact`)."""
     amount = red.add_mutually_exclusive_group(required=True)
     amount.add_argument("--ratio", type=float, help="fraction to keep, in (0, 1)")
     amount.add_argument("--count", type=int, help="exact number of Gaussians to keep")
@@ -252,9 +543,76 @@ def build_parser() -> argparse.ArgumentParser:
                           "blend: opacity-weighted colour, opacity 1 - prod(1 - alpha)")
     red.add_argument("--preset", choices=["default", "reference"], default="default",
                      help="reference: the released code's settings (depth 10, atol 1e-5)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from ghap_jax.render_cli import add_render_arguments, run_render
+
+    parser = _Parser(prog="ghap-jax", description="Compact 3D Gaussian Splatting scenes with "
+                     "GHAP (optimal-transport Gaussian mixture reduction).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    info = sub.add_parser("info", help="describe a scene file")
+    info.add_argument("scene")
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    info.set_defaults(run=cmd_info)
+
+    red = sub.add_parser("reduce", help="reduce a scene to fewer Gaussians")
+    red.add_argument("input")
+    red.add_argument("output", help="output .ply (never the input; see --force)")
+    _add_reduce_options(red)
     red.add_argument("--force", action="store_true", help="replace an existing output")
     red.add_argument("--json", action="store_true", help="print one JSON object")
     red.set_defaults(run=cmd_reduce)
+
+    ref = sub.add_parser("refine", help="fine-tune colour and opacity of a (reduced) scene")
+    ref.add_argument("input", help="the scene to refine")
+    ref.add_argument("output", help="output .ply (never the input; see --force)")
+    src = ref.add_mutually_exclusive_group(required=True)
+    src.add_argument("--teacher", metavar="FULL", help="data-free: renders of this full scene "
+                     "from orbit cameras are the targets")
+    src.add_argument("--images", metavar="DATASET", help="photographs: a NeRF folder or "
+                     "transforms json, an INRIA cameras.json (images/ beside it), or COLMAP")
+    ref.add_argument("--views", type=_positive_int, default=None,
+                     help=f"training views (teacher default {DEFAULT_VIEWS}; images: all)")
+    ref.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                     help=f"optimisation steps (default {DEFAULT_STEPS})")
+    _add_view_options(ref, training=True)
+    ref.add_argument("--force", action="store_true", help="replace an existing output")
+    ref.set_defaults(run=cmd_refine)
+
+    com = sub.add_parser("compact", help="reduce, then refine against the input's renders "
+                         "(or photographs)")
+    com.add_argument("input")
+    com.add_argument("output", help="output .ply (never the input; see --force)")
+    _add_reduce_options(com)
+    csrc = com.add_mutually_exclusive_group()
+    csrc.add_argument("--teacher-views", type=_positive_int, default=DEFAULT_VIEWS,
+                      help=f"data-free training views of the input (default {DEFAULT_VIEWS})")
+    csrc.add_argument("--images", metavar="DATASET", help="refine against photographs instead")
+    com.add_argument("--steps", type=int, default=COMPACT_STEPS,
+                     help=f"refinement steps (default {COMPACT_STEPS}; 0: reduce only)")
+    _add_view_options(com, training=True, seed=False)  # --seed comes with the reduction
+    com.add_argument("--force", action="store_true", help="replace an existing output")
+    com.set_defaults(run=cmd_compact)
+
+    ev = sub.add_parser("eval", help="score a scene against a reference scene or photographs")
+    ev.add_argument("scene")
+    esrc = ev.add_mutually_exclusive_group(required=True)
+    esrc.add_argument("--reference", metavar="FULL", help="the scene whose renders are truth")
+    esrc.add_argument("--images", metavar="DATASET", help="photographs (NeRF: the test split)")
+    cams = ev.add_mutually_exclusive_group()
+    cams.add_argument("--cameras", metavar="FILE", help="cameras for --reference renders "
+                      "(resized to --resolution wide)")
+    cams.add_argument("--orbit", type=_positive_int, default=None,
+                      help="orbit cameras around the reference (default 24)")
+    ev.add_argument("--seed", type=int, default=1000, help="orbit rig seed (default 1000)")
+    _add_view_options(ev, training=False)
+    ev.set_defaults(run=cmd_eval)
+
+    ren = sub.add_parser("render", help="render a scene to PNGs")
+    add_render_arguments(ren)
+    ren.set_defaults(run=run_render)
 
     demo = sub.add_parser("demo", help="build a procedural scene, reduce it, write both")
     demo.add_argument("--out", default="ghap_demo", help="folder for full.ply, reduced.ply")
@@ -264,14 +622,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _guarded(run: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    from ghap_jax.cameras import CameraFormatError
     from ghap_jax.io import SceneFormatError
+    from ghap_jax.splat import CapacityError
 
     try:
         return run(args)
     except UsageError as err:
         print(f"ghap-jax: error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    except SceneFormatError as err:
+    except (SceneFormatError, CameraFormatError, CapacityError) as err:
         print(f"ghap-jax: error: {err}", file=sys.stderr)
         return EXIT_DATA
     except KeyboardInterrupt:
