@@ -355,10 +355,10 @@ def _refine_config(args: argparse.Namespace, steps: int):
         raise UsageError(str(err)) from None
 
 
-def _refine_stage(scene, train, heldout, args, steps: int) -> tuple:
+def _refine_stage(scene, train, heldout, args, config) -> tuple:
     """Score, refine, score again: (refined scene, history, report fields)."""
+    steps = config.steps
     before = _scores(scene, heldout, args.background)
-    config = _refine_config(args, steps)
     refined, history = _refine_with_progress(
         scene, train, heldout=heldout if config.eval_every else None, config=config)
     after = _scores(refined, heldout, args.background)
@@ -406,12 +406,13 @@ def cmd_refine(args: argparse.Namespace) -> int:
 
     inp, out = Path(args.input), Path(args.output)
     _check_output(inp, out, args.force)
+    config = _refine_config(args, args.steps)
     t0 = time.perf_counter()
     scene = _read(args.input)
     teacher = _read(args.teacher) if args.teacher else None
     train, heldout = _targets(args, teacher)
     t_targets = time.perf_counter() - t0
-    refined, _, fields = _refine_stage(scene, train, heldout, args, args.steps)
+    refined, _, fields = _refine_stage(scene, train, heldout, args, config)
     write_scene(refined, out)
     report = {"input": str(inp), "output": str(out), "count": scene.count,
               "targets": "images" if args.images else "teacher",
@@ -435,6 +436,7 @@ def cmd_compact(args: argparse.Namespace) -> int:
     _check_amount(args)
     _check_output(inp, out, args.force)
     config = _reduce_config(args)
+    refine_config = _refine_config(args, args.steps)
     t0 = time.perf_counter()
     scene = _read(args.input)
     reduced, info = _reduce_scene(args, scene, inp, config)
@@ -443,7 +445,7 @@ def cmd_compact(args: argparse.Namespace) -> int:
     args.views = None if args.images else args.teacher_views
     train, heldout = _targets(args, scene)
     t_targets = time.perf_counter() - t1
-    refined, _, fields = _refine_stage(reduced, train, heldout, args, args.steps)
+    refined, _, fields = _refine_stage(reduced, train, heldout, args, refine_config)
     write_scene(refined, out)
     report = {"input": str(inp), "output": str(out), "input_count": info.input_count,
               "output_count": info.output_count, "reduce_seconds": round(t_reduce, 3),

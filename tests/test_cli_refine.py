@@ -1,0 +1,133 @@
+"""`ghap-jax refine`, `compact`, `eval` and `render`: outputs, JSON, exit codes, no partial files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import DATA, DONUT
+from ghap_jax import cli
+from ghap_jax import refine as refine_mod
+from ghap_jax.io import read_scene, write_scene
+from ghap_jax.scene import take
+
+LEGO = DATA / "nerf_synthetic_lego"
+SMALL = ["--resolution", "48", "--heldout", "3"]
+
+
+def run(*argv):
+    return cli.main([str(a) for a in argv])
+
+
+@pytest.fixture(scope="module")
+def sub_ply(tmp_path_factory, donut):
+    path = tmp_path_factory.mktemp("scenes") / "sub.ply"
+    idx = np.sort(np.random.default_rng(0).choice(donut.count, 3000, replace=False))
+    write_scene(take(donut, idx), path)
+    return path
+
+
+def test_refine_teacher_json(tmp_path, sub_ply, capsys):
+    out = tmp_path / "r.ply"
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--views", 6, "--steps", 24,
+               *SMALL, "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["count"] == 3000 and report["steps"] == 24 and report["train_views"] == 6
+    assert report["heldout_views"] == 3 and report["resolution"] == [48, 48]
+    assert report["after"]["psnr"] > report["before"]["psnr"]
+    assert report["lpips_available"] in (True, False)
+    refined, original = read_scene(out), read_scene(sub_ply)
+    np.testing.assert_array_equal(refined.means, original.means)
+    assert [p.name for p in tmp_path.iterdir()] == ["r.ply"]
+
+
+def test_compact_json(tmp_path, capsys):
+    out = tmp_path / "c.ply"
+    assert run("compact", DONUT, out, "--count", 2000, "--teacher-views", 6, "--steps", 12,
+               *SMALL, "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["input_count"] == 45_624 and report["output_count"] == 2000
+    for key in ("reduce_seconds", "refine_seconds", "targets_seconds", "before", "after"):
+        assert key in report
+    assert {"psnr", "psnr_masked", "ssim", "lpips"} <= set(report["after"])
+    assert read_scene(out).count == 2000
+
+
+def test_eval_reference_and_images(sub_ply, capsys):
+    assert run("eval", sub_ply, "--reference", DONUT, "--orbit", 3, "--resolution", 32,
+               "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["views"] == 3 and report["resolution"] == [32, 32]
+    assert 5 < report["scores"]["psnr"] < 60 and 0 < report["scores"]["ssim"] < 1
+    # a scene against itself: identical renders (PSNR infinite -> null), SSIM 1
+    assert run("eval", DONUT, "--reference", DONUT, "--orbit", 2, "--resolution", 32,
+               "--json") == 0
+    same = json.loads(capsys.readouterr().out)["scores"]
+    assert same["psnr"] is None and same["ssim"] == pytest.approx(1.0)
+    assert run("eval", sub_ply, "--images", LEGO, "--downscale", 25, "--background", "1,1,1") == 0
+    text = capsys.readouterr().out
+    assert "25 views, 32x32" in text and "PSNR" in text
+
+
+def test_refine_images_path(tmp_path, sub_ply, capsys):
+    out = tmp_path / "l.ply"
+    assert run("refine", sub_ply, out, "--images", LEGO, "--views", 2, "--steps", 2,
+               "--downscale", 25, "--heldout", 2, "--background", "1,1,1", "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["targets"] == "images" and report["train_views"] == 2
+    assert report["resolution"] == [32, 32] and out.is_file()
+
+
+def test_render_subcommand(tmp_path, sub_ply):
+    assert run("render", sub_ply, "--orbit", 2, "--width", 16, "--out", tmp_path / "r") == 0
+    assert len(list((tmp_path / "r").glob("*.png"))) == 2
+
+
+@pytest.mark.parametrize("argv,code,message", [
+    (["refine", "{sub}", "{tmp}/o.ply"], 2, "one of the arguments --teacher --images"),
+    (["refine", "{sub}", "{tmp}/o.ply", "--teacher", "{donut}", "--images", "{lego}"], 2,
+     "not allowed with"),
+    (["refine", "{sub}", "{tmp}/o.txt", "--teacher", "{donut}"], 2, "must be a .ply"),
+    (["refine", "{sub}", "{sub}", "--teacher", "{donut}"], 2, "overwrite the input"),
+    (["refine", "{tmp}/missing.ply", "{tmp}/o.ply", "--teacher", "{donut}"], 1, "no such file"),
+    (["refine", "{sub}", "{tmp}/o.ply", "--images", "{tmp}"], 1, "COLMAP"),
+    (["refine", "{sub}", "{tmp}/o.ply", "--teacher", "{donut}", "--downscale", "0"], 2,
+     "positive integer"),
+    (["refine", "{sub}", "{tmp}/o.ply", "--teacher", "{donut}", "--steps", "-1"], 2,
+     "steps must be"),
+    (["refine", "{sub}", "{tmp}/o.ply", "--teacher", "{donut}", "--background", "2,0,0"], 2,
+     "R,G,B"),
+    (["compact", "{donut}", "{tmp}/o.ply", "--ratio", "1.5"], 2, "strictly between"),
+    (["compact", "{donut}", "{tmp}/o.ply"], 2, "--ratio --count"),
+    (["eval", "{sub}", "--images", "{lego}", "--orbit", "3"], 2, "go with --reference"),
+    (["eval", "{sub}"], 2, "--reference --images"),
+])
+def test_exit_codes(tmp_path, sub_ply, capsys, argv, code, message):
+    subs = dict(sub=sub_ply, tmp=tmp_path, donut=DONUT, lego=LEGO)
+    assert run(*[a.format(**subs) for a in argv]) == code
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o.ply").exists()
+
+
+def test_interrupt_leaves_no_output(tmp_path, sub_ply, monkeypatch, capsys):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(refine_mod, "refine", interrupted)
+    out = tmp_path / "o.ply"
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--views", 2, "--steps", 2,
+               *SMALL) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_output_needs_force(tmp_path, sub_ply, capsys):
+    out = tmp_path / "o.ply"
+    out.write_bytes(b"old")
+    args = ["refine", sub_ply, out, "--teacher", DONUT, "--views", 2, "--steps", 1, *SMALL]
+    assert run(*args) == 2 and out.read_bytes() == b"old"
+    assert "--force" in capsys.readouterr().err
+    assert run(*args, "--force") == 0 and read_scene(out).count == 3000
