@@ -224,8 +224,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 DEFAULT_VIEWS = 48        # data-free teacher views for training
 DEFAULT_HELDOUT = 12      # held-out views (never trained on)
 DEFAULT_RESOLUTION = 256  # orbit image size (before --downscale)
-DEFAULT_STEPS = 1500
-COMPACT_STEPS = 1500
+DEFAULT_STEPS = 1000
+COMPACT_STEPS = 300  # biker rho 0.1: +2.9 dB held-out after 100 steps (RESULTS_compact.md)
 
 
 def _parse_rgb(text: str) -> tuple[float, float, float]:
