@@ -84,11 +84,7 @@ def run_render(args: argparse.Namespace) -> int:
         print(f"ghap-jax render: error: {exc}", file=sys.stderr)
         return 2
 
-    try:
-        from ghap_jax.io import SceneFormatError, read_scene
-    except ImportError:  # pragma: no cover - io lands in main
-        print("ghap-jax render: error: ghap_jax.io.read_scene is not available", file=sys.stderr)
-        return 1
+    from ghap_jax.io import SceneFormatError, read_scene
 
     try:
         scene = read_scene(args.scene)
@@ -151,7 +147,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry point (`python -m ghap_jax.render_cli`), until cli.py wires it in."""
+    """Stand-alone entry point (`python -m ghap_jax.render_cli`); `ghap-jax render` is the same."""
     parser = argparse.ArgumentParser(prog="ghap-jax render",
                                      description="Render a 3DGS scene from cameras.")
     add_render_arguments(parser)

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import struct
-import sys
-import types
 import zlib
 
 import numpy as np
@@ -63,28 +61,6 @@ def scene_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("scene") / "point_cloud.ply"
     PlyData([PlyElement.describe(arr, "vertex")]).write(str(path))
     return path, sc
-
-
-@pytest.fixture(autouse=True)
-def scene_reader(monkeypatch):
-    """Use ghap_jax.io.read_scene where it exists; on a branch without it, the test loader."""
-    try:
-        import ghap_jax.io  # noqa: F401
-    except ImportError:
-        fake = types.ModuleType("ghap_jax.io")
-
-        class SceneFormatError(ValueError):
-            pass
-
-        def read_scene(path):
-            try:
-                return load_ply_scene(path)
-            except (OSError, ValueError) as exc:
-                raise SceneFormatError(f"{path}: {exc}") from None
-
-        fake.SceneFormatError = SceneFormatError
-        fake.read_scene = read_scene
-        monkeypatch.setitem(sys.modules, "ghap_jax.io", fake)
 
 
 def parse(argv):
