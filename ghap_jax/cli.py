@@ -446,9 +446,26 @@ def _targets(args: argparse.Namespace, teacher) -> tuple:
     return _teacher_views(teacher, args, args.views or DEFAULT_VIEWS, args.heldout, seed)
 
 
-def cmd_refine(args: argparse.Namespace) -> int:
+def _write_refined(args: argparse.Namespace, refined, out: Path, t0: float, summary: str,
+                   **fields) -> int:
+    """Write a refined scene, then print its report (JSON, or a summary and the scores)."""
     from ghap_jax.io import write_scene
     from ghap_jax.metrics import lpips_available
+
+    write_scene(refined, out)
+    report = {"input": str(args.input), "output": str(out),
+              "targets": "images" if args.images else "teacher", **fields,
+              "seconds": round(time.perf_counter() - t0, 3),
+              "lpips_available": lpips_available()}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(summary)
+        _print_scores(report)
+    return EXIT_OK
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
 
     inp, out = Path(args.input), Path(args.output)
     _check_output(inp, out, args.force)
@@ -459,24 +476,14 @@ def cmd_refine(args: argparse.Namespace) -> int:
     train, heldout = _targets(args, teacher)
     t_targets = time.perf_counter() - t0
     refined, _, fields = _refine_stage(scene, train, heldout, args, config)
-    write_scene(refined, out)
-    report = {"input": str(inp), "output": str(out), "count": scene.count,
-              "targets": "images" if args.images else "teacher",
-              "targets_seconds": round(t_targets, 3), **fields,
-              "seconds": round(time.perf_counter() - t0, 3),
-              "lpips_available": lpips_available()}
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(f"{inp} -> {out}: {scene.count:,} Gaussians refined for {args.steps} steps on "
-              f"{len(train)} {report['targets']} views in {fields['refine_seconds']:.1f} s")
-        _print_scores(report)
-    return EXIT_OK
+    summary = (f"{inp} -> {out}: {scene.count:,} Gaussians refined for {args.steps} steps on "
+               f"{len(train)} {'images' if args.images else 'teacher'} views in "
+               f"{fields['refine_seconds']:.1f} s")
+    return _write_refined(args, refined, out, t0, summary, count=scene.count,
+                          targets_seconds=round(t_targets, 3), **fields)
 
 
 def cmd_compact(args: argparse.Namespace) -> int:
-    from ghap_jax.io import write_scene
-    from ghap_jax.metrics import lpips_available
 
     inp, out = Path(args.input), Path(args.output)
     _check_amount(args)
@@ -492,21 +499,12 @@ def cmd_compact(args: argparse.Namespace) -> int:
     train, heldout = _targets(args, scene)
     t_targets = time.perf_counter() - t1
     refined, _, fields = _refine_stage(reduced, train, heldout, args, refine_config)
-    write_scene(refined, out)
-    report = {"input": str(inp), "output": str(out), "input_count": info.input_count,
-              "output_count": info.output_count, "reduce_seconds": round(t_reduce, 3),
-              "targets": "images" if args.images else "teacher",
-              "targets_seconds": round(t_targets, 3), **fields,
-              "seconds": round(time.perf_counter() - t0, 3),
-              "lpips_available": lpips_available()}
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
-              f"reduction {t_reduce:.1f} s, targets {t_targets:.1f} s, refinement "
-              f"{fields['refine_seconds']:.1f} s ({args.steps} steps on {len(train)} views)")
-        _print_scores(report)
-    return EXIT_OK
+    summary = (f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
+               f"reduction {t_reduce:.1f} s, targets {t_targets:.1f} s, refinement "
+               f"{fields['refine_seconds']:.1f} s ({args.steps} steps on {len(train)} views)")
+    return _write_refined(args, refined, out, t0, summary, input_count=info.input_count,
+                          output_count=info.output_count, reduce_seconds=round(t_reduce, 3),
+                          targets_seconds=round(t_targets, 3), **fields)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

@@ -89,7 +89,7 @@ def test_render_subcommand(tmp_path, sub_ply):
     (["refine", "{sub}", "{tmp}/o.ply"], 2, "one of the arguments --teacher --images"),
     (["refine", "{sub}", "{tmp}/o.ply", "--teacher", "{donut}", "--images", "{lego}"], 2,
      "not allowed with"),
-    (["refine", "{sub}", "{tmp}/o.txt", "--teacher", "{donut}"], 2, "must be a .ply"),
+    (["refine", "{sub}", "{tmp}/o.txt", "--teacher", "{donut}"], 2, "output must be one of"),
     (["refine", "{sub}", "{sub}", "--teacher", "{donut}"], 2, "overwrite the input"),
     (["refine", "{tmp}/missing.ply", "{tmp}/o.ply", "--teacher", "{donut}"], 1, "no such file"),
     (["refine", "{sub}", "{tmp}/o.ply", "--images", "{tmp}"], 1, "COLMAP"),
