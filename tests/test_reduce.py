@@ -70,7 +70,7 @@ def test_info_reports_the_run(sh3):
         partition=PartitionConfig(block_size=64)))
     assert info.input_count == sh3.count and info.output_count == out.count
     assert info.depth == 8 and info.num_blocks == 256 and info.block_size <= 64
-    assert 1 <= info.iterations_mean <= info.iterations_max <= 100
+    assert info.iterations_max <= 100 and 1 <= info.iterations_mean <= info.iterations_max
     assert info.objective > 0 and info.reseeded >= 0
     assert set(info.seconds) == {"partition", "solve", "assemble", "total"}
 
