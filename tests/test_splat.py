@@ -325,6 +325,23 @@ def _central_difference(f, x, index, eps):
     return (float(f(xp)) - float(f(xm))) / (2 * eps)
 
 
+def _check_gradients(loss, inputs, grads, *, seed, eps, rel, abs_tol, labels, samples=4):
+    """Compare `grads` of `loss(*inputs)` with central differences at random entries."""
+    rng = np.random.default_rng(seed)
+    for which in range(3):
+        for _ in range(samples):
+            index = tuple(rng.integers(0, s) for s in inputs[which].shape)
+
+            def f(x, which=which):
+                a = list(inputs)
+                a[which] = x
+                return loss(*a)
+
+            fd = _central_difference(f, inputs[which], index, eps)
+            got = float(np.asarray(grads[which])[index])
+            assert got == pytest.approx(fd, rel=rel, abs=abs_tol), (labels[which], index)
+
+
 @pytest.fixture(scope="module")
 def prepared_rig():
     scene = smooth_scene()
@@ -345,19 +362,8 @@ def test_appearance_gradients_match_finite_differences(prepared_rig):
     np.testing.assert_allclose(np.asarray(splat.render_prepared(prep, *args, background=BG).image),
                                np.asarray(full.image), atol=1e-6)
     assert float(np.min(np.asarray(full.alpha))) > 0.5 and float(np.max(full.alpha)) < 0.999
-    rng = np.random.default_rng(1)
-    for which in range(3):
-        for _ in range(4):
-            index = tuple(rng.integers(0, s) for s in args[which].shape)
-
-            def f(x, which=which):
-                a = list(args)
-                a[which] = x
-                return appearance_loss_and_grad(*a, prep)[0]
-
-            fd = _central_difference(f, args[which], index, 1e-2)
-            got = float(np.asarray(grads[which])[index])
-            assert got == pytest.approx(fd, rel=2e-2, abs=5e-3), (which, index)
+    _check_gradients(lambda *a: appearance_loss_and_grad(*a, prep)[0], args, grads, seed=1,
+                     eps=1e-2, rel=2e-2, abs_tol=5e-3, labels=range(3))
 
 
 def test_prepared_bins_stay_exact_when_opacity_grows(prepared_rig, real_cases):
@@ -399,19 +405,8 @@ def test_geometry_gradients_match_finite_differences():
 
     leaves = [np.asarray(getattr(scene, f)) for f in fields]
     _, grads = loss_and_grad(*leaves)
-    rng = np.random.default_rng(2)
-    for which in range(3):
-        for _ in range(4):
-            index = tuple(rng.integers(0, s) for s in leaves[which].shape)
-
-            def f(x, which=which):
-                lv = list(leaves)
-                lv[which] = x
-                return loss_and_grad(*lv)[0]
-
-            fd = _central_difference(f, leaves[which], index, 3e-3)
-            got = float(np.asarray(grads[which])[index])
-            assert got == pytest.approx(fd, rel=3e-2, abs=1e-2), (fields[which], index)
+    _check_gradients(lambda *lv: loss_and_grad(*lv)[0], leaves, grads, seed=2, eps=3e-3,
+                     rel=3e-2, abs_tol=1e-2, labels=fields)
 
 
 # --------------------------------------------------------------------------- vmap and depth
