@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -22,6 +23,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 LEGO = ROOT / ".." / "shared" / "data" / "nerf_synthetic_lego"
 WHITE = (1.0, 1.0, 1.0)
+
+
+def _progress(stage: str):
+    start = time.perf_counter()
+
+    def report(step: int, total: int, loss: float, psnr: float | None) -> None:
+        if step % 250 == 0 or step == total:
+            print(f"{stage} {step}/{total} loss {loss:.4f} "
+                  f"({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
+    return report
 
 
 def main() -> None:
@@ -54,7 +65,7 @@ def main() -> None:
     t0 = time.perf_counter()
     fit_cfg = RefineConfig(steps=args.steps, train_geometry=True, lr_means=1.6e-4,
                            lr_sh_dc=1e-2, lr_opacity=5e-2, background=WHITE, eval_every=0)
-    fit, _ = refine(init, train.images, train.cameras, fit_cfg)
+    fit, _ = refine(init, train.images, train.cameras, fit_cfg, progress=_progress("fit"))
     t_fit = time.perf_counter() - t0
     write_scene(fit, args.out)
     t0 = time.perf_counter()
@@ -62,7 +73,8 @@ def main() -> None:
     t_reduce = time.perf_counter() - t0
     t0 = time.perf_counter()
     refined, _ = refine(small, train.images, train.cameras,
-                        RefineConfig(steps=args.refine_steps, background=WHITE, eval_every=0))
+                        RefineConfig(steps=args.refine_steps, background=WHITE, eval_every=0),
+                        progress=_progress("refine"))
     t_refine = time.perf_counter() - t0
     row = {"count": n, "size": [train.cameras[0].width, train.cameras[0].height],
            "train_views": len(train), "test_views": len(test),
