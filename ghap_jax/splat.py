@@ -28,7 +28,8 @@ Entry points: `render` (Python-level; chooses and grows capacities), `render_jit
 jittable, returns the needed capacities for the caller to check), and for fine-tuning with
 frozen geometry `prepare` + `render_prepared` (projection and binning done once per camera;
 the jitted step only recomputes colours and opacities, with fixed shapes, so it never
-recompiles).
+recompiles). `contributions` / `contributions_jit` sum each Gaussian's blending weight
+alpha T over the pixels of many cameras (pruning scores such as LightGaussian's).
 """
 
 from __future__ import annotations
@@ -786,8 +787,20 @@ def render_with_capacity(scene: Scene, camera: Camera, *, background: Array = (0
     if capacity is None:
         capacity = estimate_capacity(scene, camera, config)
     bg = jnp.asarray(background, jnp.float32)
+    return _run_growing(lambda cap: _render_jit(scene, camera, bg, cap, config), capacity,
+                        config, max_retries)
+
+
+def _run_growing(call: Any, capacity: Capacity, config: RenderConfig,
+                 max_retries: int) -> tuple[Any, Capacity]:
+    """Run `call(capacity) -> (result, needed)`, growing the capacity until it fits.
+
+    Returns:
+      (result, the capacity that fitted). Raises `CapacityError` after `max_retries` grown
+      attempts still overflow.
+    """
     for attempt in range(max_retries + 1):
-        out, needed = _render_jit(scene, camera, bg, capacity, config)
+        out, needed = call(capacity)
         if fits(needed, capacity):
             return out, capacity
         if attempt == max_retries:
@@ -799,6 +812,80 @@ def render_with_capacity(scene: Scene, camera: Camera, *, background: Array = (0
 def _grown(capacity: Capacity, needed: Array, config: RenderConfig) -> Capacity:
     return capacity_for(np.maximum(np.asarray(needed).reshape(-1, 2).max(axis=0),
                                    [capacity.intersections, capacity.chunks]), config)
+
+
+# --------------------------------------------------------------------------- contributions
+
+def contributions_jit(scene: Scene, camera: Camera, capacity: Capacity,
+                      config: RenderConfig = RenderConfig()) -> tuple[jax.Array, jax.Array]:
+    """Per-Gaussian blending weight summed over one camera's pixels; pure and jittable.
+
+    For Gaussian i this is sum over the image's pixels of alpha_i T_i, where alpha_i and
+    the transmittance T_i in front of it follow the renderer's rules exactly (0.99 cap,
+    1/255 skip, the 1e-4 stop) and pixels where i is skipped or excluded count 0. It is
+    computed as the gradient of the composited image of a per-Gaussian scalar feature c:
+    d/dc_i sum_pixels sum_j c_j alpha_j T_j = sum_pixels alpha_i T_i (`composite` and its
+    backward pass are reused; the weights do not depend on c, so this is exact).
+
+    Args:
+      scene: the scene (n Gaussians); no gradients flow to it.
+      camera: one camera.
+      capacity: static buffer sizes (capacity and config are static under jit).
+      config: renderer settings (`return_depth` is ignored).
+
+    Returns:
+      (weights (n,) float32, dimensionless, in pixels of full coverage; needed (2,) int32 to
+      check against `capacity` as for `render_jit`).
+    """
+    proj = jax.lax.stop_gradient(project(scene, camera, config))
+    bins = bin_tiles(proj, camera, capacity, config)
+    geometry = jnp.concatenate([proj.uv, proj.conic, proj.opacity[:, None]], axis=1)
+    config = dataclasses.replace(config, return_depth=False)
+    n = geometry.shape[0]
+
+    def composited_total(c: jax.Array) -> jax.Array:
+        feats = jnp.concatenate([geometry, c[:, None], jnp.zeros((n, 2), geometry.dtype)], 1)
+        out = composite(feats, bins, camera, jnp.zeros(3, geometry.dtype), config)
+        return jnp.sum(out.image[..., 0])
+
+    return jax.grad(composited_total)(jnp.ones(n, geometry.dtype)), bins.needed
+
+
+_contributions_jit = jax.jit(contributions_jit, static_argnames=("capacity", "config"))
+
+
+def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
+                  config: RenderConfig = RenderConfig(), capacity: Capacity | None = None,
+                  max_retries: int = 3) -> jax.Array:
+    """Sum of every Gaussian's blending weight alpha_i T_i over all pixels of all cameras.
+
+    A host-level function (capacities are chosen and grown on the host, never truncated);
+    see `contributions_jit` for the definition and the jittable per-camera core. A Gaussian
+    that no camera composites (behind every camera, outside every view, below 1/255, or
+    always behind a saturated pixel) scores exactly 0.
+
+    Args:
+      scene: the scene (n Gaussians).
+      cameras: one camera or a sequence of them (any sizes).
+      config: renderer settings.
+      capacity: buffer sizes to start from (None: `estimate_capacity` over the cameras).
+      max_retries: grown capacities to try per camera before raising `CapacityError`.
+
+    Returns:
+      (n,) float32 summed weights (units: pixels).
+    """
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    total = jnp.zeros(scene.count, jnp.float32)
+    if not cams:
+        return total
+    if capacity is None:
+        capacity = estimate_capacity(scene, cams, config)
+    for cam in cams:
+        weights, capacity = _run_growing(
+            lambda cap, cam=cam: _contributions_jit(scene, cam, cap, config), capacity, config,
+            max_retries)
+        total = total + weights
+    return total
 
 
 # --------------------------------------------------------------------------- frozen geometry

@@ -75,6 +75,17 @@ def _basis(d: np.ndarray, deg: int) -> np.ndarray:
 
 def reference_render(scene: Scene, camera, background=(0.0, 0.0, 0.0)):
     """Brute-force float64 render: (image (H, W, 3), alpha (H, W))."""
+    image, alpha, _ = _reference(scene, camera, background)
+    return image, alpha
+
+
+def reference_contributions(scene: Scene, camera) -> np.ndarray:
+    """(n,) float64 per-Gaussian sum over pixels of alpha_i T_i where it is composited."""
+    return _reference(scene, camera, (0.0, 0.0, 0.0))[2]
+
+
+def _reference(scene: Scene, camera, background):
+    """Brute-force float64 render: (image (H, W, 3), alpha (H, W), weights (n,))."""
     f = lambda a: np.asarray(a, np.float64)  # noqa: E731
     mu, ls, q = f(scene.means), f(scene.log_scales), f(scene.quats)
     R, t = f(camera.R), f(camera.t)
@@ -124,6 +135,7 @@ def reference_render(scene: Scene, camera, background=(0.0, 0.0, 0.0)):
     color = np.zeros((H * W, 3))
     trans = np.ones(H * W)
     done = np.zeros(H * W, bool)
+    weights = np.zeros(len(mu))
     for g in idx:
         dx, dy = u[g] - px, v[g] - py
         sigma = 0.5 * (A[g] * dx * dx + Cc[g] * dy * dy) + B[g] * dx * dy
@@ -136,9 +148,10 @@ def reference_render(scene: Scene, camera, background=(0.0, 0.0, 0.0)):
         done |= stop
         use = live & ~stop
         color[use] += (alpha[use] * trans[use])[:, None] * rgb[g]
+        weights[g] = np.sum(alpha[use] * trans[use])
         trans[use] = test_t[use]
     image = color + trans[:, None] * np.asarray(background, np.float64)
-    return image.reshape(H, W, 3), (1 - trans).reshape(H, W)
+    return image.reshape(H, W, 3), (1 - trans).reshape(H, W), weights
 
 
 def psnr(a, b) -> float:
