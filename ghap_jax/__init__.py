@@ -1,6 +1,7 @@
 """ghap_jax: compact trained 3D Gaussian Splatting scenes with GHAP, in JAX."""
 
-from ghap_jax import gmr, partition
+from ghap_jax import baselines, gmr, partition
+from ghap_jax.baselines import BaselineConfig, BaselineInfo, prune
 from ghap_jax.gmr import GMRConfig
 from ghap_jax.io import SceneFormatError, read_ply, read_scene, read_splat, write_ply, write_scene
 from ghap_jax.partition import PartitionConfig
@@ -17,17 +18,21 @@ from ghap_jax.scene import (
 )
 
 __all__ = [
+    "BaselineConfig",
+    "BaselineInfo",
     "GMRConfig",
     "PartitionConfig",
     "ReduceConfig",
     "ReduceInfo",
     "Scene",
     "SceneFormatError",
+    "baselines",
     "covariances",
     "covariances_from",
     "gmr",
     "opacities",
     "partition",
+    "prune",
     "quat_to_rotmat",
     "read_ply",
     "read_scene",

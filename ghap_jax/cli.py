@@ -43,18 +43,21 @@ def _enable_compilation_cache() -> None:
 
 
 def _reduce_with_progress(scene, config, **amount):
-    """`ghap_jax.reduce` with a block progress bar on stderr when it is a terminal."""
+    """`ghap_jax.reduce` (a ReduceConfig) or `ghap_jax.baselines.prune` (a BaselineConfig)
+    with a progress bar (blocks, or significance views) on stderr when it is a terminal."""
     from tqdm import tqdm
 
+    from ghap_jax.baselines import BaselineConfig, prune
     from ghap_jax.reduce import reduce
 
-    with tqdm(total=0, desc="reducing", unit="block", disable=not sys.stderr.isatty(),
+    run, unit = (prune, "view") if isinstance(config, BaselineConfig) else (reduce, "block")
+    with tqdm(total=0, desc="reducing", unit=unit, disable=not sys.stderr.isatty(),
               leave=False, file=sys.stderr) as bar:
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.update(done - bar.n)
 
-        return reduce(scene, config=config, progress=progress, **amount)
+        return run(scene, config=config, progress=progress, **amount)
 
 
 def _scene_summary(scene, path: Path) -> dict:
@@ -111,10 +114,43 @@ def _check_output(inp: Path, out: Path, force: bool) -> None:
             raise UsageError(f"{out}: exists (pass --force to replace it)")
 
 
+GHAP_ONLY_OPTIONS = ("cost", "depth", "block_size", "axis", "max_iters", "tol", "atol",
+                     "appearance", "covariance")
+SIGNIFICANCE_OPTIONS = ("significance_views", "significance_resolution")
+
+
+def _option(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _baseline_config(args: argparse.Namespace):
+    """The BaselineConfig of --method random|opacity|opacity-volume|significance.
+
+    GHAP's own options are rejected with a baseline (they would silently do nothing).
+    """
+    from ghap_jax.baselines import BaselineConfig
+
+    method = args.method.replace("-", "_")
+    given = [_option(d) for d in GHAP_ONLY_OPTIONS if getattr(args, d) is not None]
+    if args.preset != "default":
+        given.append("--preset")
+    if given:
+        raise UsageError(f"{', '.join(given)} only apply to --method ghap, not {args.method}")
+    sizes = {k: v for k, v in (("views", args.significance_views),
+                               ("resolution", args.significance_resolution)) if v is not None}
+    return BaselineConfig(method=method, seed=args.seed or 0, **sizes)
+
+
 def _reduce_config(args: argparse.Namespace):
+    """ReduceConfig for --method ghap (the default); BaselineConfig for the baselines."""
     from ghap_jax.partition import PartitionConfig
     from ghap_jax.reduce import ReduceConfig
 
+    extra = [_option(d) for d in SIGNIFICANCE_OPTIONS if getattr(args, d) is not None]
+    if extra and args.method != "significance":
+        raise UsageError(f"{', '.join(extra)} only apply to --method significance")
+    if args.method != "ghap":
+        return _baseline_config(args)
     base = ReduceConfig.reference() if args.preset == "reference" else ReduceConfig()
     gmr = base.gmr
     gmr_changes = {k: v for k, v in (("cost", args.cost), ("max_iters", args.max_iters),
@@ -173,12 +209,41 @@ def cmd_reduce(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     write_scene(reduced, out)
     t_write = time.perf_counter() - t1
+    fields, words = _method_report(info, config)
     report = {
         "input": str(inp), "output": str(out),
         "input_count": info.input_count, "output_count": info.output_count,
         "seconds": round(time.perf_counter() - t0, 4),
         "reduce_seconds": {k: round(v, 4) for k, v in info.seconds.items()},
-        "read_seconds": round(t_read, 4), "write_seconds": round(t_write, 4),
+        "read_seconds": round(t_read, 4), "write_seconds": round(t_write, 4), **fields,
+    }
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians "
+              f"in {report['seconds']:.2f} s ({words})")
+    return EXIT_OK
+
+
+def _method_report(info, config) -> tuple[dict, str]:
+    """(method-specific report fields, a few words on what was done) of a reduction."""
+    from ghap_jax.baselines import BaselineConfig
+
+    if isinstance(config, BaselineConfig):
+        fields: dict = {"method": info.method, "seed": config.seed}
+        words = {"random": f"random baseline: a uniform subset, seed {config.seed}",
+                 "opacity": "opacity baseline: kept the most opaque",
+                 "opacity_volume": "opacity-volume baseline: kept the largest opacity x volume",
+                 "significance": "significance baseline: kept the highest LightGaussian "
+                                 "global significance"}[info.method]
+        if info.views:
+            width, height = info.resolution
+            fields.update(significance_views=info.views,
+                          significance_resolution=[width, height])
+            words += f" over {info.views} orbit views at {width}x{height}"
+        return fields, words
+    fields = {
+        "method": "ghap",
         "iterations_mean": round(info.iterations_mean, 3),
         "iterations_max": info.iterations_max,
         "objective": info.objective, "reseeded": info.reseeded,
@@ -187,14 +252,9 @@ def cmd_reduce(args: argparse.Namespace) -> int:
         "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
         "colour": config.colour, "opacity": config.opacity,
     }
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians "
-              f"in {report['seconds']:.2f} s ({config.gmr.cost} cost, {info.num_blocks} blocks "
-              f"of <= {info.block_size}, {info.iterations_mean:.1f} iterations per block, "
-              f"{info.reseeded} re-seeded)")
-    return EXIT_OK
+    words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
+             f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
+    return fields, words
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -500,10 +560,11 @@ def cmd_compact(args: argparse.Namespace) -> int:
     t_targets = time.perf_counter() - t1
     refined, _, fields = _refine_stage(reduced, train, heldout, args, refine_config)
     summary = (f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
-               f"reduction {t_reduce:.1f} s, targets {t_targets:.1f} s, refinement "
+               f"reduction ({args.method}) {t_reduce:.1f} s, targets {t_targets:.1f} s, refinement "
                f"{fields['refine_seconds']:.1f} s ({args.steps} steps on {len(train)} views)")
     return _write_refined(args, refined, out, t0, summary, input_count=info.input_count,
-                          output_count=info.output_count, reduce_seconds=round(t_reduce, 3),
+                          output_count=info.output_count, method=args.method,
+                          reduce_seconds=round(t_reduce, 3),
                           targets_seconds=round(t_targets, 3), **fields)
 
 
@@ -575,11 +636,27 @@ def _add_on_invalid(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_reduce_options(red: argparse.ArgumentParser) -> None:
-    """The reduction's options (shared by `reduce` and `compact`)."""
+    """The reduction's options (shared by `reduce` and `compact`).
+
+    --method picks GHAP or a baseline; GHAP's own options (--cost ... --preset) are
+    rejected with a baseline, --significance-* with anything but significance.
+    """
     _add_on_invalid(red)
     amount = red.add_mutually_exclusive_group(required=True)
     amount.add_argument("--ratio", type=float, help="fraction to keep, in (0, 1)")
     amount.add_argument("--count", type=int, help="exact number of Gaussians to keep")
+    red.add_argument("--method", default="ghap",
+                     choices=["ghap", "random", "opacity", "opacity-volume", "significance"],
+                     help="ghap (default) merges Gaussians; the baselines keep a subset: "
+                          "random (seeded by --seed), the most opaque, the largest opacity x "
+                          "volume, or the highest LightGaussian global significance over "
+                          "orbit views (data-free)")
+    red.add_argument("--significance-views", type=_positive_int, default=None,
+                     help="orbit views scored by --method significance (default 16, "
+                          "baselines.DEFAULT_VIEWS)")
+    red.add_argument("--significance-resolution", type=_positive_int, default=None,
+                     help="their square image size in pixels (default 256, "
+                          "baselines.DEFAULT_RESOLUTION)")
     red.add_argument("--cost", choices=["frobenius", "kl"], default=None)
     tree = red.add_mutually_exclusive_group()
     tree.add_argument("--depth", type=int, help="KD-tree depth (2^D blocks)")
@@ -590,7 +667,8 @@ def _add_reduce_options(red: argparse.ArgumentParser) -> None:
     red.add_argument("--tol", type=float, default=None,
                      help="relative objective change that stops a block (default 1e-4)")
     red.add_argument("--atol", type=float, default=None, help="absolute tolerance")
-    red.add_argument("--seed", type=int, default=None)
+    red.add_argument("--seed", type=int, default=None,
+                     help="GHAP initialisation, random baseline subset, significance orbit rig")
     red.add_argument("--appearance", choices=["nearest", "blend"], default=None,
                      help="blend (default): opacity-weighted colour, opacity "
                           "1 - prod(1 - alpha); nearest: copy the donor's (the reference)")

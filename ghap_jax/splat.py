@@ -37,7 +37,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -856,7 +856,8 @@ _contributions_jit = jax.jit(contributions_jit, static_argnames=("capacity", "co
 
 def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
                   config: RenderConfig = RenderConfig(), capacity: Capacity | None = None,
-                  max_retries: int = 3) -> jax.Array:
+                  max_retries: int = 3,
+                  progress: Callable[[int, int], None] | None = None) -> jax.Array:
     """Sum of every Gaussian's blending weight alpha_i T_i over all pixels of all cameras.
 
     A host-level function (capacities are chosen and grown on the host, never truncated);
@@ -870,6 +871,7 @@ def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
       config: renderer settings.
       capacity: buffer sizes to start from (None: `estimate_capacity` over the cameras).
       max_retries: grown capacities to try per camera before raising `CapacityError`.
+      progress: optional callback(cameras_done, cameras_total) after each camera.
 
     Returns:
       (n,) float32 summed weights (units: pixels).
@@ -880,11 +882,13 @@ def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
         return total
     if capacity is None:
         capacity = estimate_capacity(scene, cams, config)
-    for cam in cams:
+    for done, cam in enumerate(cams, 1):
         weights, capacity = _run_growing(
             lambda cap, cam=cam: _contributions_jit(scene, cam, cap, config), capacity, config,
             max_retries)
         total = total + weights
+        if progress is not None:
+            progress(done, len(cams))
     return total
 
 

@@ -20,10 +20,11 @@ from ghap_jax.cameras import look_at, make_camera, orbit_cameras, stack_cameras
 from ghap_jax.scene import SH_C0, Scene
 
 try:
-    from tests._scenes import (BIKER, DONUT, SH3, load_ply_scene, psnr, reference_render,
-                               subsample)
+    from tests._scenes import (BIKER, DONUT, SH3, load_ply_scene, psnr,
+                               reference_contributions, reference_render, subsample)
 except ImportError:  # tests/ on sys.path instead of the repository root
-    from _scenes import BIKER, DONUT, SH3, load_ply_scene, psnr, reference_render, subsample
+    from _scenes import (BIKER, DONUT, SH3, load_ply_scene, psnr, reference_contributions,
+                         reference_render, subsample)
 
 CONFIG = splat.RenderConfig()
 
@@ -449,3 +450,58 @@ def test_analytic_backward_matches_autodiff_on_real_scene():
         b = np.asarray(getattr(grads["autodiff"], field))
         assert np.linalg.norm(b) > 0
         assert np.linalg.norm(a - b) <= 1e-4 * np.linalg.norm(b), field
+
+
+# --------------------------------------------------------------------------- contributions
+
+CONTRIB_N, CONTRIB_W = 200, 32
+
+
+@pytest.mark.parametrize("name,path", [("biker", BIKER), ("donut", DONUT)])
+def test_contributions_match_brute_force_reference(name, path):
+    scene = subsample(load_ply_scene(path), CONTRIB_N, seed=3)
+    cams = list(orbit_cameras(scene, 2, CONTRIB_W, CONTRIB_W, seed=4))
+    ref = sum(reference_contributions(scene, cam) for cam in cams)
+    got = np.asarray(splat.contributions(scene, cams))
+    assert got.shape == (CONTRIB_N,) and got.dtype == np.float32
+    assert np.count_nonzero(ref) > CONTRIB_N // 2  # most of the subset is seen
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-5)
+    # Summed over the Gaussians: each pixel's accumulated opacity 1 - T.
+    alpha = sum(np.asarray(splat.render(scene, cam).alpha, np.float64).sum() for cam in cams)
+    assert float(got.sum()) == pytest.approx(alpha, rel=1e-4)
+
+
+def test_contributions_grow_a_too_small_capacity():
+    scene = subsample(load_ply_scene(BIKER), CONTRIB_N, seed=3)
+    cams = list(orbit_cameras(scene, 2, CONTRIB_W, CONTRIB_W, seed=4))
+    tiny = splat.Capacity(intersections=64, chunks=CONFIG.chunk_batch)
+    assert not splat.fits(np.asarray(splat._needed_jit(scene, cams[0], CONFIG)), tiny)
+    np.testing.assert_array_equal(np.asarray(splat.contributions(scene, cams, capacity=tiny)),
+                                  np.asarray(splat.contributions(scene, cams)))
+
+
+@pytest.mark.parametrize("case", ["unseen", "occluded"])
+def test_contributions_are_exactly_zero_where_nothing_is_composited(case):
+    white = rgb_to_dc([1.0, 1.0, 1.0])
+    if case == "unseen":
+        # in view; behind the camera; far outside the view; opacity below 1/255
+        sc = hand_scene([at_pixel(15, 15, 5.0), [0.0, 0.0, -5.0], [100.0, 0.0, 5.0],
+                         at_pixel(10, 10, 5.0)], [0.1, 2.0, 0.1, 0.5],
+                        [0.9, 0.9, 0.9, 0.003], [white] * 4)
+        zero = [1, 2, 3]
+    else:
+        # two wide flat layers (256 px std: alpha 0.99, then >= 0.896 on every pixel) leave
+        # T <= 1.04e-3; the third (alpha >= 0.946) would take T below 1e-4, so every pixel
+        # stops there: it and the small Gaussian behind it are never composited.
+        sc = hand_scene([[0.0, 0.0, 5.0], [0.0, 0.0, 6.0], [0.0, 0.0, 7.0],
+                         at_pixel(15, 15, 8.0)], [40.0, 48.0, 56.0, 0.1],
+                        [0.9999, 0.9, 0.95, 0.9], [white] * 4)
+        zero = [2, 3]
+    cam = front_camera()
+    got = np.asarray(splat.contributions(sc, cam, capacity=HAND_CAP))
+    ref = reference_contributions(sc, cam)
+    np.testing.assert_array_equal(got[zero], 0.0)
+    np.testing.assert_array_equal(ref[zero], 0.0)  # the reference agrees on the setup
+    live = [i for i in range(HAND_N) if i not in zero]
+    assert np.all(got[live] > 0.1)
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5)
