@@ -80,8 +80,8 @@ class BaselineInfo(NamedTuple):
       input_count, output_count: Gaussians in and out.
       views: cameras rendered for "significance" (0 for the other methods).
       resolution: (width, height) of the first of those cameras, or None.
-      seconds: wall time per stage ("cameras", "score", "select", "total"), compilation
-        included on a first call.
+      seconds: wall time per stage ("cameras": building the orbit rig, "score", "select",
+        "total"), compilation included on a first call.
     """
 
     method: str
@@ -144,9 +144,18 @@ def random_indices(n: int, count: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(n, size=count, replace=False))
 
 
-def _orbit_rig(scene: Scene, config: BaselineConfig) -> tuple[Camera, ...]:
-    size = config.resolution
-    return orbit_cameras(scene, config.views, size, size, seed=config.seed).cameras
+def _significance_cameras(scene: Scene, config: BaselineConfig,
+                          cameras: Camera | Sequence[Camera] | None) -> tuple[Camera, ...]:
+    """The cameras "significance" scores over (the default orbit rig for None); () otherwise."""
+    if config.method != "significance":
+        return ()
+    if cameras is None:
+        size = config.resolution
+        return orbit_cameras(scene, config.views, size, size, seed=config.seed).cameras
+    cams = (cameras,) if isinstance(cameras, Camera) else tuple(cameras)
+    if not cams:
+        raise ValueError("significance needs at least one camera")
+    return cams
 
 
 def _scores(scene: Scene, config: BaselineConfig, cameras: Sequence[Camera],
@@ -183,16 +192,10 @@ def prune(scene: Scene, *, ratio: float | None = None, count: int | None = None,
     """
     n = scene.count
     count = target_count(n, ratio, count)
-    seconds: dict = {}
     t0 = time.perf_counter()
-    cams: tuple[Camera, ...] = ()
-    if config.method == "significance":
-        cams = (_orbit_rig(scene, config) if cameras is None
-                else (cameras,) if isinstance(cameras, Camera) else tuple(cameras))
-        if not cams:
-            raise ValueError("significance needs at least one camera")
-        seconds["cameras"] = time.perf_counter() - t0
+    cams = _significance_cameras(scene, config, cameras)
     t1 = time.perf_counter()
+    seconds = {"cameras": t1 - t0}
     scores = None if config.method == "random" else _scores(scene, config, cams, progress)
     t2 = time.perf_counter()
     seconds["score"] = t2 - t1
