@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Callable, Literal, NamedTuple
+from typing import Callable, Iterator, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -236,6 +236,14 @@ def _take_blocks(blocks: partition.Blocks, rows) -> partition.Blocks:
     return partition.Blocks(blocks.index[rows], blocks.mask[rows])
 
 
+def _take_rows(tree, rows):
+    return jax.tree_util.tree_map(lambda x: x[rows], tree)
+
+
+def _set_rows(rows: np.ndarray, x: jax.Array, y: jax.Array) -> jax.Array:
+    return x.at[rows].set(y[:rows.size])
+
+
 def _concat(parts):
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
 
@@ -264,9 +272,34 @@ def _placement(shard: bool) -> _Placement:
                       NamedSharding(mesh, PartitionSpec()), len(devices))
 
 
-def _solve(means, covs, weights, blocks: partition.Blocks, quotas: np.ndarray, keys,
-           m: int, config: ReduceConfig, progress) -> gmr.BlockResult:
-    """All blocks in two passes, so a few slow blocks don't hold up a whole batch.
+class Batch(NamedTuple):
+    """The data a batch of blocks is solved on, as `_start_batch` and friends take it.
+
+    Attributes:
+      means: (N, 3); covs: (N, 3, 3); weights: (N,) rows the blocks index into.
+      blocks: `Blocks` (b, s) of the batch, indices into those rows.
+      payload: anything the gatherer wants back with the batch's results.
+    """
+
+    means: jax.Array
+    covs: jax.Array
+    weights: jax.Array
+    blocks: partition.Blocks
+    payload: object = None
+
+
+Gather = Callable[[np.ndarray], Batch]
+
+
+def _gather_from(scene: Scene, covs, weights, blocks: partition.Blocks) -> Gather:
+    """The in-memory gatherer: whole arrays, the chosen blocks' rows of the index."""
+    means = jnp.asarray(scene.means)
+    return lambda sel: Batch(means, covs, weights, _take_blocks(blocks, sel), scene)
+
+
+def solve_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: ReduceConfig,
+                  progress=None):
+    """All blocks in two passes, then their results batch by batch (a generator).
 
     Pass 1 runs every block for at most `config.first_pass_iters` rounds, in batches.
     Pass 2 gathers the blocks still unconverged (usually a few percent) and runs them to
@@ -274,21 +307,35 @@ def _solve(means, covs, weights, blocks: partition.Blocks, quotas: np.ndarray, k
     from the saved loop state gives the same result as one uninterrupted run. With
     `config.shard` and several local devices, every batch is split over a 1-D mesh of
     them along the block axis (blocks are independent, so results are identical).
+
+    Args:
+      gather: maps (b,) block numbers to their `Batch` (rows from memory or a file).
+      quotas: (B,) components per block; keys: (B, 2) PRNG keys; m: slots per block.
+      config: settings; progress: optional callback(blocks_done, B) after pass-1 batches.
+
+    Yields:
+      (number of real blocks in the batch, its `Batch`, its `gmr.BlockResult` with a
+      leading batch axis), for consecutive batches in block order; the last batch is
+      padded with block 0, whose extra results are to be dropped.
     """
     place = _placement(config.shard)
-    means, covs, weights = place.put((means, covs, weights), replicated=True)
     num_blocks = quotas.shape[0]
     batch = place.round_up(min(config.batch_size, num_blocks))
     pad = (-num_blocks) % batch
     rows = np.concatenate([np.arange(num_blocks), np.zeros(pad, np.int64)])
     quotas_j = jnp.asarray(quotas, jnp.int32)
+
+    def run(fn, sel, *args):
+        data = gather(sel)
+        arrays = place.put((data.means, data.covs, data.weights), replicated=True)
+        placed = place.put((data.blocks, quotas_j[sel]) + args)
+        return data, fn(*arrays, *placed, m, config.gmr)
+
     states = []
     for start in range(0, num_blocks + pad, batch):
         sel = rows[start:start + batch]
-        states.append(_start_batch(means, covs, weights,
-                                   *place.put((_take_blocks(blocks, sel), quotas_j[sel],
-                                               keys[sel])), m, config.gmr,
-                                   config.first_pass_iters))
+        states.append(run(functools.partial(_start_batch, cap=config.first_pass_iters), sel,
+                          keys[sel])[1])
         if progress is not None:
             jax.block_until_ready(states[-1].done)
             progress(min(start + batch, num_blocks), num_blocks)
@@ -299,19 +346,12 @@ def _solve(means, covs, weights, blocks: partition.Blocks, quotas: np.ndarray, k
         sel = todo[start:start + batch]
         size = place.round_up(min(batch, 1 << max(int(sel.size - 1).bit_length(), 3)))
         padded = np.concatenate([sel, np.full(size - sel.size, sel[0])])
-        sub = jax.tree_util.tree_map(lambda x: x[padded], state)
-        sub = _resume_batch(means, covs, weights,
-                            *place.put((_take_blocks(blocks, padded), quotas_j[padded], sub)),
-                            m, config.gmr)
-        state = jax.tree_util.tree_map(lambda x, y: x.at[sel].set(y[:sel.size]), state, sub)
-    results = []
+        sub = run(_resume_batch, padded, _take_rows(state, padded))[1]
+        state = jax.tree_util.tree_map(functools.partial(_set_rows, sel), state, sub)
     for start in range(0, num_blocks + pad, batch):
         sel = rows[start:start + batch]
-        sub = jax.tree_util.tree_map(lambda x: x[sel], state)
-        results.append(_finish_batch(means, covs, weights,
-                                     *place.put((_take_blocks(blocks, sel), quotas_j[sel], sub)),
-                                     m, config.gmr))
-    return jax.tree_util.tree_map(lambda x: x[:num_blocks], _concat(results))
+        data, result = run(_finish_batch, sel, _take_rows(state, sel))
+        yield min(batch, num_blocks - start), data, result
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
@@ -351,6 +391,91 @@ def _assemble(scene: Scene, blocks: partition.Blocks, result: gmr.BlockResult,
     return reduced
 
 
+class ReducedBatch(NamedTuple):
+    """One finished batch of blocks: its reduced Gaussians, loop statistics, assemble time."""
+
+    scene: Scene
+    stats: "SolveStats"
+    assemble_seconds: float
+
+
+def reduced_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: ReduceConfig,
+                    progress=None) -> Iterator[ReducedBatch]:
+    """`solve_batches`, each finished batch given its appearance by `_assemble`, in order.
+
+    Concatenated, the batches' scenes are the reduced scene: each block's used components
+    in block order. `_assemble` sees a fixed-size `keep` (padded with slot 0 and cut
+    afterwards), so it compiles once; the payload of every `Batch` is the Scene its
+    blocks index into.
+    """
+    done = 0
+    for real, data, result in solve_batches(gather, quotas, keys, m, config, progress):
+        jax.block_until_ready(result)
+        t0 = time.perf_counter()
+        used = used_slots(quotas[done:done + real], m)
+        keep = np.zeros(data.blocks.index.shape[0] * m, np.int32)
+        keep[:used.size] = used
+        reduced = _assemble(data.payload, data.blocks, result, jnp.asarray(keep), config)
+        reduced = jax.block_until_ready(_take_rows(reduced, slice(0, used.size)))
+        stats = SolveStats(*(x[:real] for x in SolveStats.of(result)))
+        done += real
+        yield ReducedBatch(reduced, stats, time.perf_counter() - t0)
+
+
+def kd_partition(means, config: ReduceConfig) -> tuple[partition.Blocks, int]:
+    """(the KD `Blocks` of (n, 3) means, the depth), built as `reduce` builds them.
+
+    On CPU the per-axis sorts are done with NumPy (XLA's CPU sort is slow; the order is
+    the same for distinct keys); the level-by-level split is the jitted `kd_blocks`.
+    """
+    n = means.shape[0]
+    depth = config.partition.resolve_depth(n)
+    presorted = (partition.axis_orders(np.asarray(means))
+                 if jax.default_backend() == "cpu" else None)
+    blocks = _partition(jnp.asarray(means), presorted, depth, config.partition.axis)
+    return jax.block_until_ready(blocks), depth
+
+
+class SolveStats(NamedTuple):
+    """Per-block loop statistics of a reduction: (B,) arrays, host NumPy."""
+
+    iterations: np.ndarray
+    objective: np.ndarray
+    reseeded: np.ndarray
+
+    @classmethod
+    def of(cls, result: gmr.BlockResult) -> "SolveStats":
+        return cls(np.asarray(result.iterations), np.asarray(result.objective, np.float64),
+                   np.asarray(result.reseeded))
+
+    @classmethod
+    def concat(cls, parts: list["SolveStats"]) -> "SolveStats":
+        return cls(*(np.concatenate(xs) for xs in zip(*parts)))
+
+
+def reduce_info(n: int, output_count: int, depth: int, block_size: int, quotas: np.ndarray,
+                stats: SolveStats, config: ReduceConfig, seconds: dict) -> ReduceInfo:
+    """The `ReduceInfo` of a finished reduction (quotas (B,), stats per block)."""
+    nonempty = quotas > 0
+    iters = stats.iterations[nonempty]
+    return ReduceInfo(
+        input_count=n, output_count=output_count, depth=depth,
+        num_blocks=int(quotas.shape[0]), block_size=block_size,
+        iterations_mean=float(iters.mean()) if iters.size else 0.0,
+        iterations_max=int(iters.max()) if iters.size else 0,
+        objective=float(np.sum(stats.objective)),
+        reseeded=int(np.sum(stats.reseeded)),
+        unconverged_blocks=int(np.sum(iters >= config.gmr.max_iters)),
+        seconds=seconds)
+
+
+def solve_plan(n: int, depth: int, count: int, seed: int) -> tuple[np.ndarray, int, jax.Array]:
+    """(quotas (B,), component slots per block m, (B, 2) per-block PRNG keys)."""
+    quotas = block_quotas(n, depth, count)
+    keys = jax.random.split(jax.random.PRNGKey(seed), quotas.shape[0])
+    return quotas, max(int(quotas.max()), 1), keys
+
+
 def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None,
            config: ReduceConfig = ReduceConfig(),
            progress: Callable[[int, int], None] | None = None) -> tuple[Scene, ReduceInfo]:
@@ -358,6 +483,8 @@ def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None
 
     Each stage is jit-compiled once per (n, count, config) and reused. Blocks are solved
     `config.batch_size` at a time, so peak memory stays bounded for millions of Gaussians.
+    For scenes larger than memory, `ghap_jax.stream.reduce_file` gives the same result
+    file to file.
 
     Args:
       scene: the input scene.
@@ -378,38 +505,17 @@ def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None
     seconds: dict = {}
     t0 = time.perf_counter()
     covs, weights = _prepare(scene, config)
-    depth = config.partition.resolve_depth(n)
-    means = jnp.asarray(scene.means)
-    # XLA's CPU sort is slow; NumPy's argsort is the same order for distinct keys.
-    presorted = (partition.axis_orders(np.asarray(scene.means))
-                 if jax.default_backend() == "cpu" else None)
-    blocks = jax.block_until_ready(_partition(means, presorted, depth, config.partition.axis))
+    blocks, depth = kd_partition(scene.means, config)
     seconds["partition"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()
-    quotas = block_quotas(n, depth, count)
-    num_blocks = quotas.shape[0]
-    m = max(int(quotas.max()), 1)
-    keys = jax.random.split(jax.random.PRNGKey(config.seed), num_blocks)
-    result = _solve(means, covs, weights, blocks, quotas, keys, m, config, progress)
-    jax.block_until_ready(result)
-    seconds["solve"] = time.perf_counter() - t1
-
-    t2 = time.perf_counter()
-    keep = jnp.asarray(used_slots(quotas, m), jnp.int32)
-    reduced = jax.block_until_ready(_assemble(scene, blocks, result, keep, config))
-    seconds["assemble"] = time.perf_counter() - t2
+    quotas, m, keys = solve_plan(n, depth, count, config.seed)
+    gather = _gather_from(jax.tree_util.tree_map(jnp.asarray, scene), covs, weights, blocks)
+    parts = list(reduced_batches(gather, quotas, keys, m, config, progress))
+    reduced = _concat([p.scene for p in parts])
+    seconds["assemble"] = sum(p.assemble_seconds for p in parts)
+    seconds["solve"] = time.perf_counter() - t1 - seconds["assemble"]
     seconds["total"] = time.perf_counter() - t0
-
-    nonempty = quotas > 0
-    iters = np.asarray(result.iterations)[nonempty]
-    info = ReduceInfo(
-        input_count=n, output_count=int(reduced.means.shape[0]), depth=depth,
-        num_blocks=num_blocks, block_size=int(blocks.index.shape[1]),
-        iterations_mean=float(iters.mean()) if iters.size else 0.0,
-        iterations_max=int(iters.max()) if iters.size else 0,
-        objective=float(np.sum(np.asarray(result.objective, np.float64))),
-        reseeded=int(np.sum(result.reseeded)),
-        unconverged_blocks=int(np.sum(iters >= config.gmr.max_iters)),
-        seconds=seconds)
+    info = reduce_info(n, int(reduced.means.shape[0]), depth, int(blocks.index.shape[1]),
+                       quotas, SolveStats.concat([p.stats for p in parts]), config, seconds)
     return reduced, info

@@ -35,6 +35,52 @@ def _bad_rows(arr: np.ndarray) -> np.ndarray:
     return ~np.isfinite(np.asarray(arr)).reshape(len(arr), -1).all(axis=1)
 
 
+def clamp_opacity_logits(scene: Scene) -> Scene:
+    """The scene with +-inf opacity logits clamped to +-OPACITY_LOGIT_LIMIT (float32)."""
+    logits = np.asarray(scene.opacity_logits, np.float32)
+    logits = np.where(np.isinf(logits), np.sign(logits) * OPACITY_LOGIT_LIMIT, logits)
+    return scene.replace(opacity_logits=logits.astype(np.float32))
+
+
+def invalid_checks(scene: Scene) -> list[tuple[str, np.ndarray]]:
+    """(label, (n,) bool rows) for every kind of invalid Gaussian, in reporting order.
+
+    Expects clamped opacity logits (see `clamp_opacity_logits`). Row masks of chunks of
+    one file can be concatenated and passed to `invalid_mask` as one scene's.
+    """
+    checks = [("NaN or infinite means", _bad_rows(scene.means)),
+              ("NaN or infinite scales", _bad_rows(scene.log_scales)),
+              ("NaN or infinite rotations", _bad_rows(scene.quats)),
+              ("NaN or infinite f_dc", _bad_rows(scene.sh_dc)),
+              ("NaN or infinite f_rest", _bad_rows(scene.sh_rest)),
+              ("NaN opacity", np.isnan(np.asarray(scene.opacity_logits)))]
+    finite_quats = np.where(np.isfinite(scene.quats), scene.quats, 1.0)
+    checks.append(("rotations with zero norm", ~(np.linalg.norm(finite_quats, axis=1) > 0)))
+    return checks
+
+
+def check_on_invalid(on_invalid: str) -> None:
+    """Raise ValueError unless `on_invalid` is "error" or "drop"."""
+    if on_invalid not in ("error", "drop"):
+        raise ValueError(f"on_invalid must be 'error' or 'drop', got {on_invalid!r}")
+
+
+def invalid_mask(path: Path, checks: list[tuple[str, np.ndarray]],
+                 on_invalid: str = "error") -> np.ndarray:
+    """(n,) bool of the Gaussians to drop; raises SceneFormatError as `validate` documents."""
+    check_on_invalid(on_invalid)
+    bad = np.zeros(len(checks[0][1]), bool)
+    for label, rows in checks:
+        if on_invalid == "error" and rows.any():
+            raise fail(path, f"{int(rows.sum())} Gaussians with {label} "
+                             f"(first at index {int(np.argmax(rows))}; --on-invalid drop "
+                             "removes them)")
+        bad |= rows
+    if bad.all():
+        raise fail(path, "no valid Gaussians left after dropping invalid ones")
+    return bad
+
+
 def validate(path: Path, scene: Scene, on_invalid: str = "error") -> tuple[Scene, int]:
     """Check every Gaussian of a freshly decoded scene; repair or refuse what is wrong.
 
@@ -51,30 +97,11 @@ def validate(path: Path, scene: Scene, on_invalid: str = "error") -> tuple[Scene
     Returns:
       (the scene, number of Gaussians dropped).
     """
-    if on_invalid not in ("error", "drop"):
-        raise ValueError(f"on_invalid must be 'error' or 'drop', got {on_invalid!r}")
-    logits = np.asarray(scene.opacity_logits, np.float32)
-    logits = np.where(np.isinf(logits), np.sign(logits) * OPACITY_LOGIT_LIMIT, logits)
-    scene = scene.replace(opacity_logits=logits.astype(np.float32))
-    checks = [("NaN or infinite means", _bad_rows(scene.means)),
-              ("NaN or infinite scales", _bad_rows(scene.log_scales)),
-              ("NaN or infinite rotations", _bad_rows(scene.quats)),
-              ("NaN or infinite f_dc", _bad_rows(scene.sh_dc)),
-              ("NaN or infinite f_rest", _bad_rows(scene.sh_rest)),
-              ("NaN opacity", np.isnan(logits))]
-    finite_quats = np.where(np.isfinite(scene.quats), scene.quats, 1.0)
-    checks.append(("rotations with zero norm", ~(np.linalg.norm(finite_quats, axis=1) > 0)))
-    bad = np.zeros(scene.count, bool)
-    for label, rows in checks:
-        if on_invalid == "error" and rows.any():
-            raise fail(path, f"{int(rows.sum())} Gaussians with {label} "
-                             f"(first at index {int(np.argmax(rows))}; --on-invalid drop "
-                             "removes them)")
-        bad |= rows
+    check_on_invalid(on_invalid)
+    scene = clamp_opacity_logits(scene)
+    bad = invalid_mask(path, invalid_checks(scene), on_invalid)
     if not bad.any():
         return scene, 0
-    if bad.all():
-        raise fail(path, "no valid Gaussians left after dropping invalid ones")
     return take(scene, np.flatnonzero(~bad)), int(bad.sum())
 
 

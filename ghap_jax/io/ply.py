@@ -7,6 +7,7 @@ element) is recognised and handed to its own reader.
 
 from __future__ import annotations
 
+import mmap
 import os
 from pathlib import Path
 from typing import NamedTuple
@@ -23,9 +24,10 @@ _DC = ("f_dc_0", "f_dc_1", "f_dc_2")
 _SCALES = ("scale_0", "scale_1", "scale_2")
 _ROTS = ("rot_0", "rot_1", "rot_2", "rot_3")
 _REQUIRED = _POSITION + _DC + ("opacity",) + _SCALES + _ROTS
-_TYPE_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2,
-               "int16": 2, "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4,
-               "float": 4, "float32": 4, "double": 8, "float64": 8}
+_TYPE_CODES = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2",
+               "ushort": "u2", "int16": "i2", "uint16": "u2", "int": "i4", "uint": "u4",
+               "int32": "i4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+               "float64": "f8"}
 _MAX_HEADER = 1 << 20
 
 
@@ -79,25 +81,92 @@ def read_ply_header(path: Path) -> PlyHeader:
     return PlyHeader(fmt, tuple(elements), newline + 1)
 
 
+def _type_code(path: Path, element: PlyElementInfo, prop: tuple) -> str:
+    if prop[0] not in _TYPE_CODES:
+        raise fail(path, f"unknown PLY property type {prop[0]!r} in element {element.name}")
+    return _TYPE_CODES[prop[0]]
+
+
+def _row_bytes(path: Path, element: PlyElementInfo) -> int:
+    """Bytes per row of a list-free element."""
+    return sum(np.dtype(_type_code(path, element, p)).itemsize for p in element.properties)
+
+
+def _row_dtype(path: Path, element: PlyElementInfo) -> np.dtype:
+    """The little-endian structured dtype of one row of a list-free element."""
+    try:
+        return np.dtype([(p[1], "<" + _type_code(path, element, p))
+                         for p in element.properties])
+    except (TypeError, ValueError) as err:  # e.g. a property named twice
+        raise fail(path, f"bad properties in element {element.name} ({err})") from None
+
+
+def _has_lists(element: PlyElementInfo) -> bool:
+    return any(p[0] == "list" for p in element.properties)
+
+
 def _check_sizes(path: Path, header: PlyHeader) -> None:
     """For binary files, refuse headers that promise more bytes than the file holds."""
     if header.format == "ascii":
         return
     available = path.stat().st_size - header.data_offset
     for el in header.elements:
-        if any(p[0] == "list" for p in el.properties):
+        if _has_lists(el):
             return  # variable-size rows: leave the check to the parser
-        row = 0
-        for prop in el.properties:
-            if prop[0] not in _TYPE_BYTES:
-                raise fail(path, f"unknown PLY property type {prop[0]!r} in element {el.name}")
-            row += _TYPE_BYTES[prop[0]]
+        row = _row_bytes(path, el)
         if el.name == "vertex":
             check_count(path, el.count, row, available)
         elif el.count * row > available:
             raise fail(path, f"element {el.name} needs {el.count * row:,} bytes but only "
                              f"{available:,} follow (truncated or lying header)")
         available -= el.count * row
+
+
+class MappedVertices(NamedTuple):
+    """The vertex rows of a PLY file, memory-mapped read-only.
+
+    Attributes:
+      rows: (n,) structured array viewing the mapping; indexing it reads only those rows.
+      mapping: the `mmap.mmap` behind `rows`.
+    """
+
+    rows: np.ndarray
+    mapping: mmap.mmap
+
+    def release(self) -> None:
+        """Drop the pages read so far from this process's memory (they are re-read on use)."""
+        if hasattr(mmap, "MADV_DONTNEED"):
+            self.mapping.madvise(mmap.MADV_DONTNEED)
+
+
+def vertex_memmap(path: str | os.PathLike) -> MappedVertices | None:
+    """The vertex rows of a binary little-endian INRIA .ply, memory-mapped read-only.
+
+    Nothing is read but the header; rows are paged in when indexed. Returns None for a
+    PLY this cannot map (ASCII, big-endian, a compressed PLY's `chunk` element, or list
+    properties before or in the vertex element); `decode_ply` reads those.
+
+    Raises:
+      SceneFormatError: for a file that is not a PLY or whose header lies about its size.
+    """
+    path = Path(path)
+    header = read_ply_header(path)
+    _check_sizes(path, header)
+    vertex = header.element("vertex")
+    if header.format != "binary_little_endian" or vertex is None or header.element("chunk"):
+        return None
+    offset = header.data_offset
+    for el in header.elements:
+        if _has_lists(el):
+            return None
+        if el is not vertex:
+            offset += el.count * _row_bytes(path, el)
+            continue
+        with open(path, "rb") as f:
+            mapping = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        rows = np.frombuffer(mapping, dtype=_row_dtype(path, el), count=el.count, offset=offset)
+        return MappedVertices(rows, mapping)
+    return None
 
 
 def load_ply(path: Path) -> tuple[PlyHeader, plyfile.PlyData]:
@@ -191,6 +260,13 @@ def ply_vertex_array(scene: Scene) -> np.ndarray:
     for name, col in columns:
         out[name] = col
     return out
+
+
+def ply_header(dtype: np.dtype, count: int) -> bytes:
+    """The header `write_ply` writes for `count` rows of a `ply_vertex_array` dtype."""
+    described = plyfile.PlyElement.describe(np.empty(0, dtype), "vertex")
+    element = plyfile.PlyElement("vertex", described.properties, count)
+    return (plyfile.PlyData([element], text=False, byte_order="<").header + "\n").encode("ascii")
 
 
 def write_ply(scene: Scene, path: str | os.PathLike) -> None:
