@@ -66,15 +66,17 @@ def ghap_methods() -> dict[str, object]:
     rows = {
         "ghap": base,
         "ghap-kl": dataclasses.replace(base, gmr=dataclasses.replace(base.gmr, cost="kl")),
+        "ghap-scene-units": dataclasses.replace(
+            base, gmr=dataclasses.replace(base.gmr, frobenius_unit=0.0)),
         "ghap-mean-cov": dataclasses.replace(
             base, gmr=dataclasses.replace(base.gmr, covariance_update="mean")),
         "ghap-nearest": dataclasses.replace(base, colour="nearest", opacity="nearest"),
         "ghap-nearest-colour": dataclasses.replace(base, colour="nearest"),
+        "ghap-ink-opacity": dataclasses.replace(base, opacity="ink"),
+        "ghap-coverage-opacity": dataclasses.replace(base, opacity="coverage"),
+        "ghap-ink": dataclasses.replace(base, weight="ink", opacity="ink"),
         "ghap-reference": ReduceConfig.reference(),
     }
-    if "weight" in {f.name for f in dataclasses.fields(ReduceConfig)}:
-        rows["ghap-ink"] = dataclasses.replace(base, weight="ink", opacity="ink")
-        rows["ghap-ink-weight"] = dataclasses.replace(base, weight="ink")
     return rows
 
 
@@ -137,7 +139,8 @@ def one_scene(name: str, args) -> list[dict]:
     if baseline_methods():
         from ghap_jax import baselines
         for mname in baselines.METHODS:
-            methods[mname] = (lambda k, m=mname: baselines.prune(full, count=k, method=m)[0])
+            methods[mname] = (lambda k, m=mname: baselines.prune(
+                full, count=k, config=baselines.BaselineConfig(method=m))[0])
     if args.methods:
         methods = {k: v for k, v in methods.items() if k in args.methods}
     use_st = splat_transform_available() and not args.no_splat_transform
@@ -162,7 +165,8 @@ def one_scene(name: str, args) -> list[dict]:
                        "count": int(reduced.count), "seconds": round(secs, 3),
                        "first_s": round(first, 3),
                        "before": evaluate(reduced, held, with_lpips=with_lpips).as_dict()}
-                if rho in args.refine_ratios and args.refine_steps > 0:
+                refine_this = args.refine_methods is None or mname in args.refine_methods
+                if rho in args.refine_ratios and args.refine_steps > 0 and refine_this:
                     cfg = RefineConfig(steps=args.refine_steps, eval_every=0)
                     t0 = time.perf_counter()
                     refined, _ = refine(reduced, train.images, train.cameras, cfg)
@@ -243,6 +247,8 @@ def main() -> None:
     p.add_argument("--train-views", type=int, default=24, help="refinement orbit views")
     p.add_argument("--size", type=int, default=160)
     p.add_argument("--methods", nargs="*", default=None)
+    p.add_argument("--refine-methods", nargs="*", default=None,
+                   help="methods given the refinement (default: all)")
     p.add_argument("--picture-scene", default="biker")
     p.add_argument("--no-splat-transform", action="store_true")
     p.add_argument("--out", type=Path, default=OUT_JSON)

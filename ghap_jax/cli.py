@@ -115,7 +115,7 @@ def _check_output(inp: Path, out: Path, force: bool) -> None:
 
 
 GHAP_ONLY_OPTIONS = ("cost", "depth", "block_size", "axis", "max_iters", "tol", "atol",
-                     "appearance", "covariance")
+                     "appearance", "covariance", "opacity", "weight", "frobenius_unit")
 SIGNIFICANCE_OPTIONS = ("significance_views", "significance_resolution")
 
 
@@ -155,7 +155,8 @@ def _reduce_config(args: argparse.Namespace):
     gmr = base.gmr
     gmr_changes = {k: v for k, v in (("cost", args.cost), ("max_iters", args.max_iters),
                                      ("rtol", args.tol), ("atol", args.atol),
-                                     ("covariance_update", args.covariance)) if v is not None}
+                                     ("covariance_update", args.covariance),
+                                     ("frobenius_unit", args.frobenius_unit)) if v is not None}
     part = base.partition
     if args.depth is not None:
         part = PartitionConfig(depth=args.depth, axis=args.axis or part.axis)
@@ -168,6 +169,10 @@ def _reduce_config(args: argparse.Namespace):
         blend = args.appearance == "blend"
         changes.update(colour="blend" if blend else "nearest",
                        opacity="union" if blend else "nearest")
+    if args.opacity is not None:
+        changes["opacity"] = args.opacity
+    if args.weight is not None:
+        changes["weight"] = args.weight
     if args.seed is not None:
         changes["seed"] = args.seed
     try:
@@ -250,7 +255,8 @@ def _method_report(info, config) -> tuple[dict, str]:
         "unconverged_blocks": info.unconverged_blocks,
         "depth": info.depth, "blocks": info.num_blocks, "block_size": info.block_size,
         "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
-        "colour": config.colour, "opacity": config.opacity,
+        "frobenius_unit": config.gmr.frobenius_unit,
+        "colour": config.colour, "opacity": config.opacity, "weight": config.weight,
     }
     words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
              f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
@@ -672,6 +678,19 @@ def _add_reduce_options(red: argparse.ArgumentParser) -> None:
     red.add_argument("--appearance", choices=["nearest", "blend"], default=None,
                      help="blend (default): opacity-weighted colour, opacity "
                           "1 - prod(1 - alpha); nearest: copy the donor's (the reference)")
+    red.add_argument("--opacity", choices=["nearest", "union", "ink", "coverage"],
+                     default=None,
+                     help="merged opacity, overriding --appearance: union 1 - prod(1 - alpha) "
+                          "(default), ink (keeps the sum of opacity x projected area), "
+                          "coverage (union weighted by each member's share of the area), "
+                          "nearest")
+    red.add_argument("--frobenius-unit", type=float, default=None,
+                     help="frobenius cost unit in block Gaussian sizes (default 4; 0: the "
+                          "scene's own units, as the released code)")
+    red.add_argument("--weight", choices=["opacity", "ink"], default=None,
+                     help="clustering weight: opacity (default, the paper) or ink (opacity x "
+                          "projected area; can help scenes whose background is a few large "
+                          "translucent Gaussians, costs 1-3 dB on compact objects)")
     red.add_argument("--covariance", choices=["auto", "mean", "moment"], default=None,
                      help="merged covariance: moment (default; covers the members), mean "
                           "(the released code's), auto (the cost's exact barycentre)")

@@ -36,6 +36,12 @@ class GMRConfig:
       rtol: stop when |L_prev - L| <= max(atol, rtol * L_prev).
       atol: absolute tolerance on the block's objective with weights normalised to sum 1
         (the reference uses atol=1e-5, rtol=0; that depends on the scene's units).
+      frobenius_unit: 0 (the reference) evaluates the frobenius cost in the scene's units,
+        where |mu - mu'|^2 (length^2) and |Sigma - Sigma'|_F^2 (length^4) weigh against each
+        other differently in every scene; k > 0 evaluates it in units of k times the
+        block's root-mean-square Gaussian size, so the same scene at any scale (or the near
+        and far parts of one capture) reduces the same way. Objectives are then in those
+        units. Ignored by kl, which is scale free.
     """
 
     cost: Cost = "frobenius"
@@ -43,6 +49,7 @@ class GMRConfig:
     max_iters: int = 100
     rtol: float = 1e-4
     atol: float = 0.0
+    frobenius_unit: float = 0.0
 
     def __post_init__(self) -> None:
         if self.cost not in ("frobenius", "kl"):
@@ -54,6 +61,8 @@ class GMRConfig:
             raise ValueError(f"max_iters must be at least 1, got {self.max_iters}")
         if self.rtol < 0 or self.atol < 0:
             raise ValueError("tolerances must be non-negative")
+        if not self.frobenius_unit >= 0:
+            raise ValueError(f"frobenius_unit must be >= 0, got {self.frobenius_unit}")
 
     @property
     def moment_matching(self) -> bool:
@@ -271,13 +280,17 @@ def block_frame(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: ja
     covs6 = jnp.where(valid[:, None], covs6, jnp.asarray([1.0, 1, 1, 0, 0, 0], covs6.dtype))
     # Both costs are translation invariant: centre the block so float32 differences stay
     # small. KL is also scale invariant: rescale to unit variance so determinants of
-    # tiny Gaussians (1e-4 units across) neither underflow nor lose precision.
+    # tiny Gaussians (1e-4 units across) neither underflow nor lose precision. The
+    # frobenius cost is not: its unit is a choice (`frobenius_unit`).
     total = jnp.sum(jnp.where(valid, weights, 0.0))
     w = jnp.where(valid, weights, 0.0) / jnp.where(total > 0, total, 1.0)
     origin = jnp.sum(w[:, None] * means, 0)
+    var = jnp.sum(w * (covs6[:, 0] + covs6[:, 1] + covs6[:, 2])) / 3.0
+    rms = jnp.sqrt(jnp.where(var > 0, var, 1.0))
     if config.cost == "kl":
-        var = jnp.sum(w * (covs6[:, 0] + covs6[:, 1] + covs6[:, 2])) / 3.0
-        unit = jnp.sqrt(jnp.where(var > 0, var, 1.0))
+        unit = rms
+    elif config.frobenius_unit > 0:
+        unit = config.frobenius_unit * rms
     else:
         unit = jnp.asarray(1.0, means.dtype)
     return BlockFrame(x=(means - origin) / unit, covs6=covs6 / (unit * unit), w=w,

@@ -30,9 +30,10 @@ class ReduceConfig:
 
     The defaults are chosen for a reduction that looks right before any fine-tuning:
     moment-matched covariances (merged Gaussians cover their members instead of leaving
-    holes), opacity-weighted colour and mass-preserving opacity. On 4 orbit views at 128²
-    they scored 30.3 dB (procedural demo scene) and 28.3 dB (donut) against 21.5 and 21.6 dB
-    for the released recipe, which `ReduceConfig.reference()` reproduces.
+    holes), the frobenius cost in units of each block's Gaussian size (so a scene's units
+    do not decide the clusters), opacity-weighted colour and mass-preserving opacity. See
+    benchmarks/RESULTS.md (bench_quality) for every rule against the others and against
+    pruning and splat-transform; `ReduceConfig.reference()` is the released recipe.
 
     Attributes:
       gmr: the per-block loop (cost, covariance update, tolerances).
@@ -40,7 +41,15 @@ class ReduceConfig:
       colour: "nearest" copies the SH of the original cheapest to each component (the
         reference); "blend" takes the opacity-weighted mean SH of the cluster's members.
       opacity: "nearest" copies the donor's opacity (the reference); "union" keeps the
-        cluster's opacity mass, 1 - prod(1 - alpha_i), capped at 0.99.
+        cluster's opacity mass, 1 - prod(1 - alpha_i), capped at 0.99; "ink" keeps the
+        cluster's ink (opacity x mean projected area, see `weight`): sum(alpha_i A_i) / A,
+        A the merged Gaussian's area; "coverage" lets each member's transmittance act on
+        its share of the merged area, 1 - prod(1 - alpha_i)^(A_i / A) (union when the
+        members are stacked, ink when they lie side by side). Neither exceeds union.
+      weight: the clustering weight of each Gaussian, which weights the barycentres and
+        the blended colour: "opacity" (the paper) or "ink", opacity x mean projected area
+        A = pi/3 (s1 s2 + s1 s3 + s2 s3) of its 1-sigma ellipsoid, which lets the few
+        large translucent Gaussians of a background pull the merged ones their way.
       seed: seed of the random initialisation (one key per block is split from it).
       batch_size: blocks solved together (bounds peak memory).
       first_pass_iters: rounds every block gets in the first pass; the few blocks still
@@ -53,10 +62,11 @@ class ReduceConfig:
         with XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
 
-    gmr: gmr.GMRConfig = gmr.GMRConfig(covariance_update="moment")
+    gmr: gmr.GMRConfig = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0)
     partition: partition.PartitionConfig = partition.PartitionConfig()
     colour: Literal["nearest", "blend"] = "blend"
-    opacity: Literal["nearest", "union"] = "union"
+    opacity: Literal["nearest", "union", "ink"] = "union"
+    weight: Literal["opacity", "ink"] = "opacity"
     seed: int = 0
     batch_size: int = 256
     first_pass_iters: int = 12
@@ -67,8 +77,10 @@ class ReduceConfig:
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
             raise ValueError(f"colour must be 'nearest' or 'blend', got {self.colour!r}")
-        if self.opacity not in ("nearest", "union"):
-            raise ValueError(f"opacity must be 'nearest' or 'union', got {self.opacity!r}")
+        if self.opacity not in ("nearest", "union", "ink", "coverage"):
+            raise ValueError(f"opacity must be 'nearest', 'union' or 'ink', got {self.opacity!r}")
+        if self.weight not in ("opacity", "ink"):
+            raise ValueError(f"weight must be 'opacity' or 'ink', got {self.weight!r}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
 
@@ -139,8 +151,28 @@ def block_quotas(n: int, depth: int, count: int) -> np.ndarray:
     return np.diff(cut)
 
 
-def _weights(opacity: jax.Array, min_weight: float) -> jax.Array:
-    return jnp.maximum(opacity, min_weight)
+def projected_areas(log_scales: jax.Array) -> jax.Array:
+    """(n,) mean projected area pi/3 (s1 s2 + s1 s3 + s2 s3) of 1-sigma ellipsoids.
+
+    Args:
+      log_scales: (n, 3) log standard deviations (scene units).
+    """
+    s = jnp.exp(log_scales)
+    pairs = s[:, 0] * s[:, 1] + s[:, 0] * s[:, 2] + s[:, 1] * s[:, 2]
+    return (jnp.pi / 3.0) * pairs
+
+
+def clustering_weights(scene: Scene, weight: str, min_opacity: float = 0.0) -> jax.Array:
+    """(n,) weight of every Gaussian: "opacity", or "ink" (opacity x `projected_areas`).
+
+    The opacity is floored at `min_opacity` first, so fully transparent Gaussians can still
+    count; the ink weight scales with the scene's units squared, which changes no
+    barycentre.
+    """
+    alpha = jnp.maximum(opacities(scene), min_opacity)
+    if weight == "ink":
+        return alpha * projected_areas(scene.log_scales)
+    return alpha
 
 
 def _gather_blocks(means, covs, weights, blocks: partition.Blocks):
@@ -191,7 +223,7 @@ def flatten_components(result: gmr.BlockResult, quotas: np.ndarray):
 @functools.partial(jax.jit, static_argnames=("config",))
 def _prepare(scene: Scene, config: ReduceConfig):
     covs = covariances(scene)
-    return covs, _weights(opacities(scene), config.min_weight)
+    return covs, clustering_weights(scene, config.weight, config.min_weight)
 
 
 @functools.partial(jax.jit, static_argnames=("depth", "axis"))
@@ -378,14 +410,22 @@ def _assemble(scene: Scene, blocks: partition.Blocks, result: gmr.BlockResult,
         return sums[:-1][keep]
 
     if config.colour == "blend":
-        wsum = jnp.maximum(cluster_sum(alpha), 1e-12)
-        sh_dc = cluster_sum(alpha[:, None] * scene.sh_dc[originals]) / wsum[:, None]
-        sh_rest = cluster_sum(alpha[:, None, None] * scene.sh_rest[originals])
+        w = clustering_weights(scene, config.weight)[originals]
+        wsum = jnp.maximum(cluster_sum(w), 1e-30)
+        sh_dc = cluster_sum(w[:, None] * scene.sh_dc[originals]) / wsum[:, None]
+        sh_rest = cluster_sum(w[:, None, None] * scene.sh_rest[originals])
         reduced = reduced.replace(sh_dc=sh_dc, sh_rest=sh_rest / wsum[:, None, None])
-    if config.opacity == "union":
+    if config.opacity != "nearest":
         log_clear = cluster_sum(jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY)))
-        union = jnp.clip(-jnp.expm1(log_clear), 1e-12, MAX_UNION_OPACITY)
-        logit = jnp.clip(jnp.log(union) - jnp.log1p(-union), -OPACITY_LOGIT_LIMIT,
+        merged = jnp.clip(-jnp.expm1(log_clear), 1e-12, MAX_UNION_OPACITY)
+        if config.opacity == "ink":
+            ink = cluster_sum(clustering_weights(scene, "ink")[originals])
+            merged = jnp.clip(ink / projected_areas(log_scales), 1e-12, merged)
+        if config.opacity == "coverage":
+            area = projected_areas(scene.log_scales)[originals]
+            clear = cluster_sum(area * jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY)))
+            merged = jnp.clip(-jnp.expm1(clear / projected_areas(log_scales)), 1e-12, merged)
+        logit = jnp.clip(jnp.log(merged) - jnp.log1p(-merged), -OPACITY_LOGIT_LIMIT,
                          OPACITY_LOGIT_LIMIT)
         reduced = reduced.replace(opacity_logits=logit)
     return reduced

@@ -1,5 +1,6 @@
 """The ghap-jax command line: outputs, JSON, exit codes, and no partial files."""
 
+import dataclasses
 import importlib
 import json
 import subprocess
@@ -35,6 +36,25 @@ def test_reduce_json_and_output(tmp_path, capsys):
     assert report["input_count"] == 45_624 and report["output_count"] == 4_562
     assert read_scene(out).count == 4_562
     assert [p.name for p in tmp_path.iterdir()] == ["small.ply"]
+
+
+def test_reduce_weight_and_opacity_options(tmp_path, capsys):
+    from ghap_jax.reduce import ReduceConfig, reduce
+
+    out = tmp_path / "ink.ply"
+    assert run("reduce", SH3, out, "--count", 700, "--weight", "ink", "--opacity", "ink",
+               "--frobenius-unit", 2, "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert (report["weight"], report["opacity"], report["colour"]) == ("ink", "ink", "blend")
+    assert report["frobenius_unit"] == 2.0
+    default = ReduceConfig()
+    config = dataclasses.replace(default, weight="ink", opacity="ink", gmr=dataclasses.replace(
+        default.gmr, frobenius_unit=2.0))
+    expected, _ = reduce(read_scene(SH3), count=700, config=config)
+    got = read_scene(out)
+    np.testing.assert_allclose(got.means, expected.means, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(got.opacity_logits, expected.opacity_logits, rtol=1e-5,
+                               atol=1e-5)
 
 
 def test_reduce_human_output(tmp_path, capsys):

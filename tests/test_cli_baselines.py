@@ -65,6 +65,7 @@ def test_ghap_reports_its_method(tmp_path, capsys):
 
 @pytest.mark.parametrize("extra,message", [
     (["--method", "random", "--cost", "kl"], "--cost only apply to --method ghap"),
+    (["--method", "random", "--weight", "ink"], "--weight only apply to --method ghap"),
     (["--method", "opacity", "--depth", "3", "--appearance", "nearest"],
      "--depth, --appearance only apply to --method ghap"),
     (["--method", "significance", "--preset", "reference"], "--preset only apply"),

@@ -104,6 +104,43 @@ def test_agrees_with_numpy_reference_loop(cost, moment):
     np.testing.assert_allclose(float(out.objective), ref["objective"], rtol=1e-3)
 
 
+def test_frobenius_unit_is_the_reference_loop_in_block_units():
+    means, covs, w = real_block(700)
+    k = 4.0
+    config = gmr.GMRConfig(cost="frobenius", frobenius_unit=k, rtol=1e-4, max_iters=50)
+    out, init = _solve(means, covs, w, 15, config, seed=3)
+    # Restated in NumPy: the unit is k times the weighted rms of the Gaussians' sizes.
+    w64 = w / w.sum()
+    origin = w64 @ means
+    unit = k * np.sqrt(np.sum(w64 * np.trace(covs, axis1=1, axis2=2)) / 3.0)
+    ref = reference.reduce_block((means - origin) / unit, covs / unit**2, w, init,
+                                 cost="frobenius", moment=False, max_iters=50, rtol=1e-4)
+    np.testing.assert_array_equal(np.asarray(out.assignment), ref["assignment"])
+    np.testing.assert_allclose(np.asarray(out.means), ref["means"] * unit + origin,
+                               atol=1e-5 * unit)
+
+
+@pytest.mark.parametrize("cost,unit", [("frobenius", 4.0), ("kl", 0.0)])
+def test_scale_free_costs_reduce_a_rescaled_block_the_same_way(cost, unit):
+    means, covs, w = real_block(300)
+    config = gmr.GMRConfig(cost=cost, frobenius_unit=unit, max_iters=50)
+    small, _ = _solve(means, covs, w, 12, config, seed=1)
+    big, _ = _solve(means * 1000.0, covs * 1e6, w, 12, config, seed=1)
+    np.testing.assert_array_equal(np.asarray(small.assignment), np.asarray(big.assignment))
+    np.testing.assert_allclose(np.asarray(big.means) / 1000.0, np.asarray(small.means),
+                               rtol=1e-4, atol=1e-6)
+
+
+def test_absolute_frobenius_units_change_with_scale():
+    # The reference's cost mixes length^2 and length^4: at 1000x the covariance term
+    # dominates and the clusters change, which is what frobenius_unit removes.
+    means, covs, w = real_block(300)
+    config = gmr.GMRConfig(cost="frobenius", max_iters=50)
+    small, _ = _solve(means, covs, w, 12, config, seed=1)
+    big, _ = _solve(means * 1000.0, covs * 1e6, w, 12, config, seed=1)
+    assert np.any(np.asarray(small.assignment) != np.asarray(big.assignment))
+
+
 def test_empty_clusters_are_reseeded():
     # Ten copies of each of 3 Gaussians plus 20 distinct ones; starting every component
     # on copies of the same Gaussian leaves all but one empty.
@@ -166,3 +203,5 @@ def test_config_validation():
         gmr.GMRConfig(cost="wasserstein")
     with pytest.raises(ValueError, match="max_iters"):
         gmr.GMRConfig(max_iters=0)
+    with pytest.raises(ValueError, match="frobenius_unit"):
+        gmr.GMRConfig(frobenius_unit=-1.0)

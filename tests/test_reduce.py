@@ -131,6 +131,48 @@ def test_blend_and_union_by_hand(cost):
         assert got == pytest.approx(union, rel=1e-4)
 
 
+@pytest.mark.parametrize("rule", ["ink", "coverage"])
+@pytest.mark.parametrize("scale", [1.0, 1e-3])
+def test_ink_weight_and_area_opacity_rules_by_hand(scale, rule):
+    scene, alpha, sh_dc, _ = _two_clusters()
+    rng = np.random.default_rng(1)
+    log_s = rng.uniform(-7.5, -6.0, size=(10, 3)) + np.log(scale)
+    scene = scene.replace(means=(scene.means * scale).astype(np.float32),
+                          log_scales=log_s.astype(np.float32))
+    config = R.ReduceConfig(weight="ink", opacity=rule, partition=PartitionConfig(depth=0))
+    out, _ = R.reduce(scene, count=2, config=config)
+    s = np.exp(log_s)
+    area = np.pi / 3 * (s[:, 0] * s[:, 1] + s[:, 0] * s[:, 2] + s[:, 1] * s[:, 2])
+    order = np.argsort(np.asarray(out.means)[:, 0])
+    for k, members in enumerate([slice(0, 5), slice(5, 10)]):
+        j = order[k]
+        ink = alpha[members] * area[members]
+        np.testing.assert_allclose(np.asarray(out.means)[j],
+                                   ink @ scene.means[members] / ink.sum(), rtol=1e-5,
+                                   atol=1e-5 * scale)
+        np.testing.assert_allclose(np.asarray(out.sh_dc)[j], ink @ sh_dc[members] / ink.sum(),
+                                   atol=1e-5)
+        sm = np.exp(np.asarray(out.log_scales, np.float64)[j])
+        merged_area = np.pi / 3 * (sm[0] * sm[1] + sm[0] * sm[2] + sm[1] * sm[2])
+        union = min(1 - np.prod(1 - alpha[members]), 0.99)
+        if rule == "ink":  # the cluster's opacity x area, spread over the merged area
+            expected = min(ink.sum() / merged_area, union)
+        else:  # each member's transmittance over its share of the merged area
+            clear = area[members] @ np.log1p(-alpha[members]) / merged_area
+            expected = min(-np.expm1(clear), union)
+        got = 1 / (1 + np.exp(-float(out.opacity_logits[j])))
+        assert got == pytest.approx(expected, rel=1e-4)
+        # The cluster spreads wider than its members, so the rule stays below union.
+        assert expected < union
+
+
+def test_unknown_weight_and_opacity_rules_are_rejected():
+    with pytest.raises(ValueError, match="weight must be"):
+        R.ReduceConfig(weight="area")
+    with pytest.raises(ValueError, match="opacity must be"):
+        R.ReduceConfig(opacity="mass")
+
+
 def test_nearest_copies_donor_appearance_and_extras():
     scene, alpha, sh_dc, _ = _two_clusters()
     config = R.ReduceConfig(partition=PartitionConfig(depth=0), colour="nearest",
