@@ -100,14 +100,16 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         rows.append(row)
     print("\n| ρ | Gaussians | reduce s | teacher s | refine s (ms/step) | steps | PSNR before → after"
-          " (masked) | SSIM before → after | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          " (masked) | SSIM before → after | LPIPS before → after | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         b, a = r["before"], r["after"]
+        lpips = (f"{b['lpips']:.4f} → {a['lpips']:.4f}" if b.get("lpips") is not None
+                 else "not installed")
         print(f"| {r['ratio']} | {r['output_count']:,} | {r['reduce_s']} | {r['teacher_s']} | "
               f"{r['refine_s']} ({r['step_ms']}) | {r['steps']} | {b['psnr']:.2f} → "
               f"{a['psnr']:.2f} ({b['psnr_masked']:.2f} → {a['psnr_masked']:.2f}) | "
-              f"{b['ssim']:.4f} → {a['ssim']:.4f} | {r['peak_rss_mb']} |")
+              f"{b['ssim']:.4f} → {a['ssim']:.4f} | {lpips} | {r['peak_rss_mb']} |")
 
 
 if __name__ == "__main__":
