@@ -20,6 +20,10 @@ Array = Any  # jax.Array or np.ndarray: scenes read from disk hold NumPy arrays.
 SH_C0 = 0.28209479177387814
 # Logit used in place of +-inf opacity logits (other tools write them for alpha 0 and 1).
 OPACITY_LOGIT_LIMIT = 30.0
+# Log-scales are clamped to +-LOG_SCALE_LIMIT when covariances are formed: e^(4 * 20) is
+# still finite in float32 (the Frobenius cost squares variances) and e^-40 is no denormal,
+# while a real scene's log-scales lie within about [-15, 5].
+LOG_SCALE_LIMIT = 20.0
 
 
 def sh_rest_count(degree: int) -> int:
@@ -87,11 +91,15 @@ def opacities(scene: Scene) -> jax.Array:
 def quat_to_rotmat(quats: Array) -> jax.Array:
     """Rotation matrices from (..., 4) (w, x, y, z) quaternions, normalised first.
 
+    A zero quaternion (invalid in a file, see `ghap_jax.io.load_scene`) gives the
+    identity rather than NaN.
+
     Returns:
       (..., 3, 3) rotation matrices R such that a local vector v maps to R v.
     """
     q = jnp.asarray(quats)
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    norm = jnp.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / jnp.where(norm > 0, norm, 1.0)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rows = [
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -130,9 +138,13 @@ def rotmat_to_quat(rot: Array) -> jax.Array:
 
 
 def covariances_from(log_scales: Array, quats: Array) -> jax.Array:
-    """(..., 3, 3) covariances R diag(exp(2 log_scale)) R^T."""
+    """(..., 3, 3) covariances R diag(exp(2 log_scale)) R^T.
+
+    Log-scales beyond +-LOG_SCALE_LIMIT are clamped first, so absurd scales (a hostile
+    file's 1e30) give large but finite covariances instead of inf/NaN in every cost.
+    """
     rot = quat_to_rotmat(quats)
-    var = jnp.exp(2.0 * jnp.asarray(log_scales))
+    var = jnp.exp(2.0 * jnp.clip(jnp.asarray(log_scales), -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
     return jnp.einsum("...ij,...j,...kj->...ik", rot, var, rot)
 
 
