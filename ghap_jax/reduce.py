@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import gmr, partition
 from ghap_jax.scene import (OPACITY_LOGIT_LIMIT, Scene, covariances, opacities,
-                            scale_rotation_from_covariances)
+                            scale_rotation_from_covariances, take)
 
 MAX_UNION_OPACITY = 0.99
 
@@ -291,10 +291,29 @@ class Batch(NamedTuple):
 Gather = Callable[[np.ndarray], Batch]
 
 
-def _gather_from(scene: Scene, covs, weights, blocks: partition.Blocks) -> Gather:
-    """The in-memory gatherer: whole arrays, the chosen blocks' rows of the index."""
-    means = jnp.asarray(scene.means)
-    return lambda sel: Batch(means, covs, weights, _take_blocks(blocks, sel), scene)
+def local_batch(rows: Scene, mask, config: ReduceConfig) -> Batch:
+    """The `Batch` of b blocks whose (b * s) rows, in block-slot order, are `rows`.
+
+    Both gatherers (memory and file) end here, so the solver and `_assemble` see the same
+    shapes and values either way and compile to the same programs: results are bitwise
+    the same whichever way the rows were fetched.
+
+    Args:
+      rows: the Gaussians of every slot of the batch (a padding slot holds any row).
+      mask: (b, s) bool, the real slots.
+      config: settings (clustering weights).
+    """
+    b, s = mask.shape
+    covs, weights = _prepare(rows, config)
+    local = partition.Blocks(jnp.arange(b * s, dtype=jnp.int32).reshape(b, s),
+                             jnp.asarray(mask))
+    return Batch(jnp.asarray(rows.means), covs, weights, local, rows)
+
+
+def _gather_from(scene: Scene, blocks: partition.Blocks, config: ReduceConfig) -> Gather:
+    """The in-memory gatherer: the chosen blocks' rows taken from the whole scene."""
+    return lambda sel: local_batch(take(scene, blocks.index[sel].reshape(-1)),
+                                   blocks.mask[sel], config)
 
 
 def solve_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: ReduceConfig,
@@ -504,13 +523,12 @@ def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None
     count = target_count(n, ratio, count)
     seconds: dict = {}
     t0 = time.perf_counter()
-    covs, weights = _prepare(scene, config)
     blocks, depth = kd_partition(scene.means, config)
     seconds["partition"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()
     quotas, m, keys = solve_plan(n, depth, count, config.seed)
-    gather = _gather_from(jax.tree_util.tree_map(jnp.asarray, scene), covs, weights, blocks)
+    gather = _gather_from(jax.tree_util.tree_map(jnp.asarray, scene), blocks, config)
     parts = list(reduced_batches(gather, quotas, keys, m, config, progress))
     reduced = _concat([p.scene for p in parts])
     seconds["assemble"] = sum(p.assemble_seconds for p in parts)

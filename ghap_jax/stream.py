@@ -22,25 +22,47 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterator, NamedTuple
+from typing import BinaryIO, NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
 from ghap_jax import partition
 from ghap_jax.io import load_scene, write_scene
-from ghap_jax.io._common import (atomic_output, check_on_invalid, clamp_opacity_logits, fail,
-                                 invalid_checks, invalid_mask)
-from ghap_jax.io.ply import (MappedVertices, ply_header, ply_vertex_array, scene_from_vertices,
-                             vertex_memmap)
-from ghap_jax.reduce import (Batch, ReduceConfig, ReduceInfo, ReducedBatch, SolveStats,
-                             _prepare, kd_partition, reduce, reduce_info, reduced_batches,
-                             solve_plan, target_count)
+from ghap_jax.io._common import (
+    atomic_output,
+    check_on_invalid,
+    clamp_opacity_logits,
+    fail,
+    invalid_checks,
+    invalid_mask,
+)
+from ghap_jax.io.ply import (
+    MappedVertices,
+    ply_header,
+    ply_vertex_array,
+    scene_from_vertices,
+    vertex_memmap,
+)
+from ghap_jax.reduce import (
+    Batch,
+    ReduceConfig,
+    ReducedBatch,
+    ReduceInfo,
+    SolveStats,
+    kd_partition,
+    local_batch,
+    reduce,
+    reduce_info,
+    reduced_batches,
+    solve_plan,
+    target_count,
+)
 from ghap_jax.scene import Scene, take
 
-
 CHUNK_ROWS = 1 << 18  # rows per chunk of the validation pass
+DEFAULT_CONFIG = ReduceConfig()
 
 
 class FileReduceInfo(NamedTuple):
@@ -68,7 +90,7 @@ class _Valid(NamedTuple):
 
 def reduce_file(in_path: str | os.PathLike, out_path: str | os.PathLike, *,
                 ratio: float | None = None, count: int | None = None,
-                config: ReduceConfig = ReduceConfig(), on_invalid: str = "error",
+                config: ReduceConfig = DEFAULT_CONFIG, on_invalid: str = "error",
                 progress: Callable[[int, int], None] | None = None,
                 chunk_rows: int = CHUNK_ROWS) -> FileReduceInfo:
     """Reduce the scene in `in_path` to `count` (or floor(ratio * n)) Gaussians, into `out_path`.
@@ -155,19 +177,16 @@ def _gatherer(path: Path, mapped: MappedVertices, valid_rows: np.ndarray,
               blocks: partition.Blocks, config: ReduceConfig):
     """A `reduce.Gather` reading the chosen blocks' rows from the file.
 
-    The batch's rows are laid out in block-slot order (padding slots hold the row the
-    in-memory index's 0 points at), read from the mapping in file order, and given the
-    same covariances and weights as `reduce` gives them; the payload is their Scene.
+    The batch's rows are read from the mapping in file order, laid out in block-slot order
+    (padding slots hold the row the index's 0 points at, as in memory) and handed to
+    `reduce.local_batch`, as the in-memory gatherer's rows are.
     """
     def gather(sel: np.ndarray) -> Batch:
         index = blocks.index[sel]
         unique, inverse = np.unique(valid_rows[index.reshape(-1)], return_inverse=True)
-        scene = take(_chunk_scene(path, mapped, unique), inverse.reshape(-1))
+        rows = take(_chunk_scene(path, mapped, unique), inverse.reshape(-1))
         mapped.release()
-        covs, weights = _prepare(scene, config)
-        local = partition.Blocks(jnp.arange(index.size, dtype=jnp.int32).reshape(index.shape),
-                                 jnp.asarray(blocks.mask[sel]))
-        return Batch(jnp.asarray(scene.means), covs, weights, local, scene)
+        return local_batch(rows, blocks.mask[sel], config)
 
     return gather
 
