@@ -3,20 +3,23 @@
 Exit codes: 0 success; 1 a data problem (missing, unreadable or invalid scene file);
 2 a usage problem (bad arguments, a request the scene cannot meet, an output path that
 exists or is the input); 130 interrupted. Errors are one line on stderr; output files
-are written atomically, so a failed or interrupted run leaves none behind.
+are written atomically, so a failed or interrupted run leaves none behind. `reduce
+--stream` (automatic for a .ply larger than 1/16 of memory) has the same codes, report
+and output file as the in-memory path.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 EXIT_OK, EXIT_DATA, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -42,21 +45,28 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 
-def _reduce_with_progress(scene, config, **amount):
-    """`ghap_jax.reduce` (a ReduceConfig) or `ghap_jax.baselines.prune` (a BaselineConfig)
-    with a progress bar (blocks, or significance views) on stderr when it is a terminal."""
+@contextlib.contextmanager
+def _progress_bar(unit: str) -> Iterator[Callable[[int, int], None]]:
+    """A progress callback(done, total) drawing a bar on stderr when it is a terminal."""
     from tqdm import tqdm
 
-    from ghap_jax.baselines import BaselineConfig, prune
-    from ghap_jax.reduce import reduce
-
-    run, unit = (prune, "view") if isinstance(config, BaselineConfig) else (reduce, "block")
     with tqdm(total=0, desc="reducing", unit=unit, disable=not sys.stderr.isatty(),
               leave=False, file=sys.stderr) as bar:
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.update(done - bar.n)
 
+        yield progress
+
+
+def _reduce_with_progress(scene, config, **amount):
+    """`ghap_jax.reduce` (a ReduceConfig) or `ghap_jax.baselines.prune` (a BaselineConfig)
+    with a progress bar (blocks, or significance views) on stderr when it is a terminal."""
+    from ghap_jax.baselines import BaselineConfig, prune
+    from ghap_jax.reduce import reduce
+
+    run, unit = (prune, "view") if isinstance(config, BaselineConfig) else (reduce, "block")
+    with _progress_bar(unit) as progress:
         return run(scene, config=config, progress=progress, **amount)
 
 
@@ -79,13 +89,17 @@ def _scene_summary(scene, path: Path) -> dict:
     }
 
 
+def _report_dropped(path, dropped: int) -> None:
+    if dropped:
+        print(f"ghap-jax: {path}: dropped {dropped:,} Gaussians with NaN/Inf or degenerate "
+              "values (--on-invalid drop)", file=sys.stderr)
+
+
 def _read(path: str, on_invalid: str = "error"):
     from ghap_jax.io import load_scene
 
     scene, dropped = load_scene(path, on_invalid=on_invalid)
-    if dropped:
-        print(f"ghap-jax: {path}: dropped {dropped:,} Gaussians with NaN/Inf or degenerate "
-              "values (--on-invalid drop)", file=sys.stderr)
+    _report_dropped(path, dropped)
     return scene
 
 
@@ -195,6 +209,53 @@ def _reduce_scene(args: argparse.Namespace, scene, inp: Path, config):
     return _reduce_with_progress(scene, config, count=count)
 
 
+# Stream automatically (reduce_file) when the input .ply is larger than this fraction of
+# the machine's memory: the in-memory path peaks at about 12x the file of an SH0 scene
+# (3M Gaussians: 168 MB file, 2.0 GB peak RSS; benchmarks/RESULTS.md).
+AUTO_STREAM_MEMORY_FRACTION = 1 / 16
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _stream_wanted(args: argparse.Namespace, inp: Path, out: Path, config) -> bool:
+    """--stream, --no-stream, or by default: a .ply to a .ply larger than
+    AUTO_STREAM_MEMORY_FRACTION of physical memory (GHAP only; the result is the same)."""
+    from ghap_jax.baselines import BaselineConfig
+
+    if isinstance(config, BaselineConfig):
+        if args.stream:
+            raise UsageError(f"--stream applies to --method ghap only, not {args.method}")
+        return False
+    if args.stream is not None:
+        return args.stream
+    memory = _physical_memory()
+    plys = inp.suffix.lower() == ".ply" and out.suffix.lower() == ".ply"
+    return (plys and memory is not None and inp.is_file()
+            and inp.stat().st_size > AUTO_STREAM_MEMORY_FRACTION * memory)
+
+
+def _reduce_streamed(args: argparse.Namespace, inp: Path, out: Path, config):
+    """`ghap_jax.stream.reduce_file` with a progress bar: its FileReduceInfo."""
+    from ghap_jax.io import SceneFormatError
+    from ghap_jax.stream import reduce_file
+
+    with _progress_bar("block") as progress:
+        try:
+            result = reduce_file(inp, out, ratio=args.ratio, count=args.count, config=config,
+                                 on_invalid=args.on_invalid, progress=progress)
+        except SceneFormatError:
+            raise
+        except ValueError as err:  # a ratio or count the scene cannot meet
+            raise UsageError(f"{inp}: {err}") from None
+    _report_dropped(inp, result.dropped)
+    return result
+
+
 def cmd_reduce(args: argparse.Namespace) -> int:
     from ghap_jax.io import write_scene
 
@@ -203,20 +264,33 @@ def cmd_reduce(args: argparse.Namespace) -> int:
     _check_output(inp, out, args.force)
     config = _reduce_config(args)
     t0 = time.perf_counter()
-    scene = _read(args.input, args.on_invalid)
-    t_read = time.perf_counter() - t0
-    reduced, info = _reduce_scene(args, scene, inp, config)
-    t1 = time.perf_counter()
-    write_scene(reduced, out)
-    t_write = time.perf_counter() - t1
+    streamed = None
+    if _stream_wanted(args, inp, out, config):
+        result = _reduce_streamed(args, inp, out, config)
+        info, streamed = result.reduce, result.streamed
+        t_read, t_write = info.seconds["read"], info.seconds["write"]
+        info = info._replace(seconds={k: v for k, v in info.seconds.items()
+                                      if k not in ("read", "write")})
+    else:
+        scene = _read(args.input, args.on_invalid)
+        t_read = time.perf_counter() - t0
+        reduced, info = _reduce_scene(args, scene, inp, config)
+        t1 = time.perf_counter()
+        write_scene(reduced, out)
+        t_write = time.perf_counter() - t1
     fields, words = _method_report(info, config)
     report = {
         "input": str(inp), "output": str(out),
         "input_count": info.input_count, "output_count": info.output_count,
         "seconds": round(time.perf_counter() - t0, 4),
         "reduce_seconds": {k: round(v, 4) for k, v in info.seconds.items()},
-        "read_seconds": round(t_read, 4), "write_seconds": round(t_write, 4), **fields,
+        "read_seconds": round(t_read, 4), "write_seconds": round(t_write, 4),
+        "streamed": bool(streamed), **fields,
     }
+    if streamed is not None and not streamed:
+        words += "; read into memory: streaming needs a binary .ply in and out"
+    elif streamed:
+        words += "; streamed from the file"
     if args.json:
         print(json.dumps(report))
     else:
@@ -387,7 +461,7 @@ def _image_views(dataset: str, args: argparse.Namespace, limit: int | None, held
     from ghap_jax.refine import Views, load_image_views
 
     train_src, test_src = _split_dataset(Path(dataset))
-    load = dict(background=args.background, downscale=args.downscale)
+    load = {"background": args.background, "downscale": args.downscale}
     if test_src is not None:
         train = load_image_views(train_src, limit=limit, **load)
         held = load_image_views(test_src, limit=heldout, **load)
@@ -696,6 +770,10 @@ def build_parser() -> argparse.ArgumentParser:
     red.add_argument("input")
     red.add_argument("output", help="output .ply (never the input; see --force)")
     _add_reduce_options(red)
+    red.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
+                     help="out of core: memory-map a binary .ply input and write the .ply "
+                          "output batch by batch (same result as in memory). Default: on "
+                          "when the input is larger than 1/16 of physical memory")
     red.add_argument("--force", action="store_true", help="replace an existing output")
     red.add_argument("--json", action="store_true", help="print one JSON object")
     red.set_defaults(run=cmd_reduce)
