@@ -1,0 +1,179 @@
+"""Out-of-core reduction at scale: time and peak RSS of `reduce_file`; writes its RESULTS.md section.
+
+    python benchmarks/bench_scale.py                       # 1M, 3M, 10M and in-memory 1M
+    python benchmarks/bench_scale.py --sizes 1000000 --memory 1000000
+
+Each scene is made of children of the biker's Gaussians (benchmarks/synthetic.py) and
+written to a binary .ply under a temporary folder (default: the system's, never the
+repository) piece by piece, so the generator never holds the scene. Every reduction to
+10% runs in its own subprocess: its wall time is split into the validation pass over the
+file ("read"), the KD partition, the solver, the appearance ("assemble") and the output
+("write"); its peak RSS is the child's own `ru_maxrss` (os.wait4). Compilation happens
+inside the first call of each process and is included (a fresh process is what a user
+runs). The in-memory path (`read_scene` + `reduce` + `write_ply`) runs on the same file
+for comparison, and its output is compared byte for byte with the streamed one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from _results import machine, write_section
+
+SIZES = [1_000_000, 3_000_000, 10_000_000]
+RATIO = 0.1
+GENERATE_CHUNK = 1 << 20
+
+
+def generate(n: int, path: Path) -> float:
+    """Write n children of the biker to `path` (binary INRIA .ply), piece by piece; seconds."""
+    from synthetic import biker, children_chunks
+
+    from ghap_jax.io.ply import ply_header, ply_vertex_array
+
+    t0 = time.perf_counter()
+    with open(path, "wb") as f:
+        for i, piece in enumerate(children_chunks(biker(), n, chunk=GENERATE_CHUNK)):
+            rows = ply_vertex_array(piece)
+            if i == 0:
+                f.write(ply_header(rows.dtype, n))
+            f.write(rows.tobytes())
+    return time.perf_counter() - t0
+
+
+def worker(mode: str, src: Path, out: Path) -> dict:
+    """Two reductions in this process, 'stream' (reduce_file) or 'memory': the first
+    compiles, the second is timed warm (same shapes, no compilation)."""
+    first = _reduce_once(mode, src, out)
+    out.unlink()
+    t0 = time.perf_counter()
+    warm = _reduce_once(mode, src, out)
+    warm["first_s"] = first["seconds"]["total"]
+    warm["wall_s"] = time.perf_counter() - t0
+    return warm
+
+
+def _reduce_once(mode: str, src: Path, out: Path) -> dict:
+    from ghap_jax.stream import reduce_file
+
+    if mode == "stream":
+        result = reduce_file(src, out, ratio=RATIO)
+        assert result.streamed
+        info = result.reduce
+        seconds = dict(info.seconds)
+    else:
+        from ghap_jax.io import read_scene, write_ply
+        from ghap_jax.reduce import reduce
+
+        t0 = time.perf_counter()
+        scene = read_scene(src)
+        t_read = time.perf_counter() - t0
+        reduced, info = reduce(scene, ratio=RATIO)
+        t1 = time.perf_counter()
+        write_ply(reduced, out)
+        seconds = {**info.seconds, "read": t_read, "write": time.perf_counter() - t1,
+                   "total": time.perf_counter() - t0}
+    return {"mode": mode, "n": info.input_count, "out": info.output_count,
+            "depth": info.depth, "block": info.block_size, "iters": info.iterations_mean,
+            "seconds": seconds, "objective": info.objective}
+
+
+def run_worker(mode: str, src: Path, out: Path) -> dict:
+    """`worker` in a fresh process, pinned where this one is; adds its peak RSS (MB)."""
+    cmd = [sys.executable, __file__, "--worker", mode, str(src), str(out)]
+    env = {**os.environ, "GHAP_JAX_CACHE": "off"}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, env=env, text=True)
+    stdout = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{mode} worker on {src} failed with exit code {proc.returncode}")
+    row = json.loads(stdout.strip().splitlines()[-1])
+    return {**row, "process_s": time.perf_counter() - t0,
+            "peak_rss_mb": usage.ru_maxrss / 1024.0}
+
+
+STAGES = ("read", "partition", "solve", "assemble", "write")
+
+
+def render(rows: list[dict], header: str, notes: list[str]) -> str:
+    lines = ["## Out-of-core reduction at scale (issue 6): `benchmarks/bench_scale.py`", "",
+             header, "",
+             ("| n | path | file MB | out | depth / block | first call s | warm s (read / "
+              "partition / solve / assemble / write) | warm s per M Gaussians | iters | "
+              "peak RSS MB |"),
+             "|" + "---|" * 10]
+    for r in rows:
+        st = r["seconds"]
+        split = " / ".join(f"{st[k]:.2f}" for k in STAGES)
+        lines.append(
+            f"| {r['n']:,} | {r['mode']} | {r['file_mb']:.0f} | {r['out']:,} | "
+            f"{r['depth']} / {r['block']} | {r['first_s']:.1f} | **{st["total"]:.2f}** "
+            f"({split}) | {st['total'] / (r['n'] / 1e6):.1f} | {r['iters']:.1f} | "
+            f"{r['peak_rss_mb']:.0f} |")
+    lines += [""] + notes
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--worker", nargs=3, metavar=("MODE", "SRC", "OUT"))
+    parser.add_argument("--sizes", type=int, nargs="+", default=SIZES)
+    parser.add_argument("--memory", type=int, nargs="*", default=[1_000_000],
+                        help="sizes also reduced in memory, for comparison")
+    parser.add_argument("--tmp", type=Path, default=None, help="folder for the scene files")
+    parser.add_argument("--note", action="append", default=[], help="a line for RESULTS.md")
+    parser.add_argument("--out", type=Path, default=HERE / "RESULTS.md")
+    args = parser.parse_args()
+    if args.worker:
+        mode, src, out = args.worker
+        print(json.dumps(worker(mode, Path(src), Path(out))))
+        return
+    started = time.strftime("%Y-%m-%d %H:%M")
+    header_machine = machine()
+    rows, notes = [], []
+    with tempfile.TemporaryDirectory(dir=args.tmp, prefix="ghap_scale_") as tmp:
+        for n in args.sizes:
+            src = Path(tmp) / f"children_{n}.ply"
+            gen_s = generate(n, src)
+            file_mb = src.stat().st_size / 2**20
+            print(f"generated {n:,} Gaussians ({file_mb:.0f} MB) in {gen_s:.1f} s", flush=True)
+            modes = ["stream"] + (["memory"] if n in args.memory else [])
+            outs = {}
+            for mode in modes:
+                outs[mode] = Path(tmp) / f"out_{mode}_{n}.ply"
+                row = {**run_worker(mode, src, outs[mode]), "file_mb": file_mb}
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+            if "memory" in outs:
+                same = outs["stream"].read_bytes() == outs["memory"].read_bytes()
+                notes.append(f"At {n:,}: the streamed and in-memory output files are "
+                             f"{'byte-identical' if same else 'DIFFERENT'}.")
+                print(notes[-1], flush=True)
+            for path in [src, *outs.values()]:
+                path.unlink()
+    header = (f"Machine: {header_machine}. Measured {started} to "
+              f"{time.strftime('%H:%M')}. Every row is a fresh process (persistent "
+              "compilation cache off) reducing the file to 10% with the default settings "
+              "twice: 'first call' includes compilation, 'warm' is the second run (same "
+              "shapes) split by stage; peak RSS is that process's own ru_maxrss over both. "
+              "Scenes are children of the biker's Gaussians (benchmarks/synthetic.py), "
+              "written piece by piece to a temporary .ply and deleted afterwards. 'read' is "
+              "the validation pass over the memory-mapped file for the streamed path, the "
+              "whole read for the in-memory one.")
+    write_section("bench_scale", render(rows, header, notes + args.note), args.out)
+
+
+if __name__ == "__main__":
+    main()
