@@ -119,7 +119,7 @@ def render(rows: list[dict], header: str, notes: list[str]) -> str:
         split = " / ".join(f"{st[k]:.2f}" for k in STAGES)
         lines.append(
             f"| {r['n']:,} | {r['mode']} | {r['file_mb']:.0f} | {r['out']:,} | "
-            f"{r['depth']} / {r['block']} | {r['first_s']:.1f} | **{st["total"]:.2f}** "
+            f"{r['depth']} / {r['block']} | {r['first_s']:.1f} | **{st['total']:.2f}** "
             f"({split}) | {st['total'] / (r['n'] / 1e6):.1f} | {r['iters']:.1f} | "
             f"{r['peak_rss_mb']:.0f} |")
     lines += [""] + notes
