@@ -248,28 +248,55 @@ def _concat(parts):
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
+def _global_array(x, sharding: NamedSharding) -> jax.Array:
+    """A global array of host value `x` (the same on every process): each process puts only
+    the shards its own devices hold."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+
 class _Placement(NamedTuple):
-    """Where batches of blocks live: split over all local devices, or on the default one."""
+    """Where batches of blocks live: split over all devices, or on the default one.
+
+    With several processes (after `jax.distributed.initialize()`) the mesh spans every
+    process's devices; every process runs the same loop on the same host values, feeds
+    the shards of its own devices and gets every result back (an all-gather).
+    """
 
     blocks: NamedSharding | None
     replicated: NamedSharding | None
     devices: int
+    multiprocess: bool = False
 
     def put(self, tree, replicated: bool = False):
         sharding = self.replicated if replicated else self.blocks
-        return tree if sharding is None else jax.device_put(tree, sharding)
+        if sharding is None:
+            return tree
+        if self.multiprocess:
+            return jax.tree_util.tree_map(lambda x: _global_array(x, sharding), tree)
+        return jax.device_put(tree, sharding)
+
+    def get(self, tree):
+        """Results as arrays this process can read whole (a no-op on one process)."""
+        if not self.multiprocess:
+            return tree
+        from jax.experimental import multihost_utils
+
+        return jax.tree_util.tree_map(jnp.asarray,
+                                      multihost_utils.process_allgather(tree, tiled=True))
 
     def round_up(self, size: int) -> int:
         return -(-size // self.devices) * self.devices
 
 
 def _placement(shard: bool) -> _Placement:
-    devices = jax.local_devices()
+    multiprocess = jax.process_count() > 1
+    devices = jax.devices() if multiprocess else jax.local_devices()
     if not shard or len(devices) == 1:
         return _Placement(None, None, 1)
     mesh = Mesh(np.asarray(devices), ("blocks",))
     return _Placement(NamedSharding(mesh, PartitionSpec("blocks")),
-                      NamedSharding(mesh, PartitionSpec()), len(devices))
+                      NamedSharding(mesh, PartitionSpec()), len(devices), multiprocess)
 
 
 class Batch(NamedTuple):
@@ -325,7 +352,9 @@ def solve_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: Redu
     the end, in a batch padded to a power of two so its compilation is reused. Resuming
     from the saved loop state gives the same result as one uninterrupted run. With
     `config.shard` and several local devices, every batch is split over a 1-D mesh of
-    them along the block axis (blocks are independent, so results are identical).
+    them along the block axis (blocks are independent, so results are identical); after
+    `jax.distributed.initialize()` the mesh spans the devices of every process, each
+    process feeds its own devices' shards and every process gets all the results.
 
     Args:
       gather: maps (b,) block numbers to their `Batch` (rows from memory or a file).
@@ -348,7 +377,7 @@ def solve_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: Redu
         data = gather(sel)
         arrays = place.put((data.means, data.covs, data.weights), replicated=True)
         placed = place.put((data.blocks, quotas_j[sel]) + args)
-        return data, fn(*arrays, *placed, m, config.gmr)
+        return data, place.get(fn(*arrays, *placed, m, config.gmr))
 
     states = []
     for start in range(0, num_blocks + pad, batch):

@@ -338,3 +338,16 @@ def test_zero_scale_splat_is_invalid(tmp_path):
     path.write_bytes(bytes(raw))
     with pytest.raises(SceneFormatError, match="scales"):
         read_scene(path)
+
+
+def test_outputs_get_ordinary_permissions(tmp_path):
+    import os
+    import stat
+
+    out = tmp_path / "out.ply"
+    umask = os.umask(0o022)
+    try:
+        write_ply(load(SH3), out)
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644  # not mkstemp's 0600
