@@ -92,14 +92,16 @@ def quat_to_rotmat(quats: Array) -> jax.Array:
     """Rotation matrices from (..., 4) (w, x, y, z) quaternions, normalised first.
 
     A zero quaternion (invalid in a file, see `ghap_jax.io.load_scene`) gives the
-    identity rather than NaN.
+    identity rather than NaN; huge or tiny (1e+-30) components are normalised exactly.
 
     Returns:
       (..., 3, 3) rotation matrices R such that a local vector v maps to R v.
     """
     q = jnp.asarray(quats)
-    norm = jnp.linalg.norm(q, axis=-1, keepdims=True)
-    q = q / jnp.where(norm > 0, norm, 1.0)
+    # Divide by the largest component first: the norm of 1e30s (or 1e-30s) stays finite.
+    peak = jnp.max(jnp.abs(q), axis=-1, keepdims=True)
+    q = q / jnp.where(peak > 0, peak, 1.0)
+    q = q / jnp.where(peak > 0, jnp.linalg.norm(q, axis=-1, keepdims=True), 1.0)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     rows = [
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],

@@ -38,7 +38,8 @@ def _bad_rows(arr: np.ndarray) -> np.ndarray:
 def clamp_opacity_logits(scene: Scene) -> Scene:
     """The scene with +-inf opacity logits clamped to +-OPACITY_LOGIT_LIMIT (float32)."""
     logits = np.asarray(scene.opacity_logits, np.float32)
-    logits = np.where(np.isinf(logits), np.sign(logits) * OPACITY_LOGIT_LIMIT, logits)
+    with np.errstate(invalid="ignore"):  # NaN logits stay NaN (invalid_checks flags them)
+        logits = np.where(np.isinf(logits), np.sign(logits) * OPACITY_LOGIT_LIMIT, logits)
     return scene.replace(opacity_logits=logits.astype(np.float32))
 
 
@@ -55,7 +56,8 @@ def invalid_checks(scene: Scene) -> list[tuple[str, np.ndarray]]:
               ("NaN or infinite f_rest", _bad_rows(scene.sh_rest)),
               ("NaN opacity", np.isnan(np.asarray(scene.opacity_logits)))]
     finite_quats = np.where(np.isfinite(scene.quats), scene.quats, 1.0)
-    checks.append(("rotations with zero norm", ~(np.linalg.norm(finite_quats, axis=1) > 0)))
+    # All four components zero (no norm: it would underflow for 1e-30s and overflow for 1e30s).
+    checks.append(("rotations with zero norm", ~(np.abs(finite_quats).max(axis=1) > 0)))
     return checks
 
 

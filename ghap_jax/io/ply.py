@@ -73,6 +73,9 @@ def read_ply_header(path: Path) -> PlyHeader:
             elements.append(PlyElementInfo(words[1], int(words[2]), ()))
         elif words[0] == "property" and elements and len(words) >= 3:
             last = elements[-1]
+            if any(p[-1] == words[-1] for p in last.properties):
+                raise fail(path, f"property {words[-1]!r} declared twice in element "
+                                 f"{last.name}")
             elements[-1] = last._replace(properties=last.properties + (tuple(words[1:]),))
         else:
             raise fail(path, f"malformed PLY header line {raw.strip()!r}")
