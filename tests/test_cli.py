@@ -64,8 +64,11 @@ def _truncated_ply(path):
     ("donut", [], 2, "one of the arguments --ratio --count is required"),
     ("donut", ["--ratio", "0.1", "--count", "5"], 2, "not allowed with"),
     ("donut", ["--ratio", "0.1", "--cost", "l2"], 2, "invalid choice"),
+    ("donut", ["--ratio", "0.00001"], 2, "keeps none"),
 ])
-def test_bad_inputs_exit_codes_and_no_output(tmp_path, capsys, make_input, extra, code, message):
+@pytest.mark.parametrize("stream", ["--no-stream", "--stream"])
+def test_bad_inputs_exit_codes_and_no_output(tmp_path, capsys, make_input, extra, code, message,
+                                             stream):
     if make_input == "donut":
         src = DONUT
     else:
@@ -74,7 +77,7 @@ def test_bad_inputs_exit_codes_and_no_output(tmp_path, capsys, make_input, extra
             make_input(src)
     out = tmp_path / "out.ply"
     before = sorted(p.name for p in tmp_path.iterdir())
-    assert run("reduce", src, out, *extra) == code
+    assert run("reduce", src, out, stream, *extra) == code
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == before

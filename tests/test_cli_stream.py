@@ -1,11 +1,12 @@
-"""`ghap-jax reduce --stream`: same file as in memory, same report, exit codes, no partial files."""
+"""`ghap-jax reduce --stream`: same file as in memory, same report, no partial files.
+
+The error cases and their exit codes run with --stream and --no-stream in test_cli.py.
+"""
 
 import json
 
-import numpy as np
-import plyfile
-import pytest
 from conftest import DONUT
+from test_cli import _nan_ply
 
 from ghap_jax import cli, stream
 from ghap_jax.io import read_scene
@@ -57,38 +58,13 @@ def test_non_ply_output_falls_back_to_memory(tmp_path, capsys):
     assert read_scene(out).count == 4_562
 
 
-def _nan_ply(path):
-    data = plyfile.PlyData.read(str(DONUT))["vertex"].data[:300].copy()
-    data["y"][17] = np.nan
-    plyfile.PlyData([plyfile.PlyElement.describe(data, "vertex")]).write(str(path))
-
-
-def _truncated_ply(path):
-    raw = DONUT.read_bytes()
-    path.write_bytes(raw[: len(raw) // 2])
-
-
-@pytest.mark.parametrize("make_input,extra,code,message", [
-    (None, ["--ratio", "0.1"], 1, "no such file"),
-    (_truncated_ply, ["--ratio", "0.1"], 1, "truncated"),
-    (_nan_ply, ["--ratio", "0.1"], 1, "NaN or infinite means"),
-    ("donut", ["--count", "45625"], 2, "count must be between 1 and"),
-    ("donut", ["--ratio", "0.00001"], 2, "keeps none"),
-    ("donut", ["--ratio", "0.1", "--method", "random"], 2, "--stream applies to --method ghap"),
-])
-def test_errors_exit_codes_and_no_output(tmp_path, capsys, make_input, extra, code, message):
-    if make_input == "donut":
-        src = DONUT
-    else:
-        src = tmp_path / "in.ply"
-        if make_input is not None:
-            make_input(src)
+def test_baselines_are_not_streamed(tmp_path, capsys):
     out = tmp_path / "out.ply"
-    before = sorted(p.name for p in tmp_path.iterdir())
-    assert run("reduce", src, out, "--stream", *extra) == code
-    err = capsys.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
-    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert run("reduce", DONUT, out, "--ratio", 0.1, "--method", "random", "--stream") == 2
+    assert "--stream applies to --method ghap only" in capsys.readouterr().err
+    assert not out.exists()
+    assert run("reduce", DONUT, out, "--ratio", 0.1, "--method", "random", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["streamed"] is False
 
 
 def test_drop_reports_the_count(tmp_path, capsys):
@@ -98,7 +74,7 @@ def test_drop_reports_the_count(tmp_path, capsys):
                "--on-invalid", "drop", "--json") == 0
     captured = capsys.readouterr()
     assert "dropped 1 Gaussians" in captured.err
-    assert json.loads(captured.out)["input_count"] == 299
+    assert json.loads(captured.out)["input_count"] == 199
 
 
 def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
