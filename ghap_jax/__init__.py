@@ -16,10 +16,12 @@ from ghap_jax.scene import (
     scale_rotation_from_covariances,
     take,
 )
+from ghap_jax.stream import FileReduceInfo, reduce_file
 
 __all__ = [
     "BaselineConfig",
     "BaselineInfo",
+    "FileReduceInfo",
     "GMRConfig",
     "PartitionConfig",
     "ReduceConfig",
@@ -38,6 +40,7 @@ __all__ = [
     "read_scene",
     "read_splat",
     "reduce",
+    "reduce_file",
     "reduce_mixture",
     "rotmat_to_quat",
     "scale_rotation_from_covariances",
