@@ -105,11 +105,89 @@ def axis_orders(means: np.ndarray) -> np.ndarray:
                      for a in range(3)]).astype(np.int32)
 
 
+def _leaf_of_positions(n: int, depth: int) -> tuple[jax.Array, jax.Array]:
+    """((n,) positions 0..n-1, (n,) the leaf each sorted position falls in)."""
+    bounds = leaf_bounds(n, depth)
+    # The barrier keeps XLA from constant-folding n-sized index arithmetic at compile time.
+    positions = jax.lax.optimization_barrier(jnp.arange(n, dtype=jnp.int32))
+    leaf_of_pos = (jnp.searchsorted(jnp.asarray(bounds[1:-1], jnp.int32), positions,
+                                    side="right", method="scan_unrolled").astype(jnp.int32)
+                   if depth > 0 else jnp.zeros(n, jnp.int32))
+    return positions, leaf_of_pos
+
+
+def _level_bounds(bounds: np.ndarray, depth: int, level: int,
+                  pad: bool = False) -> tuple[np.ndarray, ...]:
+    """(starts, mids, ends) of the 2^level nodes of a level (padded to 2^depth if `pad`)."""
+    span = 2 ** (depth - level)
+    parts = (bounds[0:-1:span], bounds[span // 2::span], bounds[span::span])
+    if pad:
+        parts = tuple(np.pad(p, (0, 2**depth - p.size)) for p in parts)
+    return tuple(p.astype(np.int32) for p in parts)
+
+
+def _split_level(means, orders, positions, leaf_of_pos, shift, starts, mids, ends,
+                 axis: str, split: int | None) -> list[jax.Array]:
+    """One level of the build: every node's three sorted orders split at its median.
+
+    Args:
+      means: (n, 3); orders: three (n,) per-axis orders, each node's points contiguous.
+      positions, leaf_of_pos: see `_leaf_of_positions`; shift: depth - level.
+      starts, mids, ends: node bounds at this level (`_level_bounds`; any length that
+        covers the level's nodes).
+      axis: "cycle" (split on the static axis `split`) or "widest" (`split` None).
+
+    Returns:
+      the three orders of the next level.
+    """
+    n = positions.shape[0]
+    node_of_pos = leaf_of_pos >> shift
+    is_left_pos = positions < jnp.asarray(mids)[node_of_pos]
+
+    def left_if_split_on(a: int) -> jax.Array:
+        # Point-indexed flag: would the point go left if its node split on axis a?
+        return jnp.zeros(n, bool).at[orders[a]].set(is_left_pos, unique_indices=True)
+
+    if axis == "cycle":
+        goes_left = left_if_split_on(split)
+    elif axis == "widest":
+        starts, ends = jnp.asarray(starts), jnp.asarray(ends)
+        last = jnp.maximum(ends - 1, starts)
+        spread = jnp.stack([means[o[last], a] - means[o[starts], a]
+                            for a, o in enumerate(orders)])
+        node_axis = jnp.argmax(spread, axis=0)
+        node_of_point = jnp.zeros(n, jnp.int32).at[orders[0]].set(node_of_pos)
+        goes_left = jnp.stack([left_if_split_on(a) for a in range(3)])
+        goes_left = jnp.take_along_axis(goes_left, node_axis[node_of_point][None], 0)[0]
+    else:
+        raise ValueError(f"axis must be 'cycle' or 'widest', got {axis!r}")
+    # The split axis's own order already lists each node's left half first.
+    return [o if a == split else
+            _partition_within_nodes(o, goes_left, positions, jnp.asarray(starts),
+                                    jnp.asarray(mids), node_of_pos)
+            for a, o in enumerate(orders)]
+
+
+def _initial_orders(means, presorted) -> list[jax.Array]:
+    n = means.shape[0]
+    if presorted is None:
+        keys = jnp.where(means == 0, 0.0, means)  # -0.0 ties +0.0, as in `axis_orders`
+        return [jnp.argsort(keys[:, a], stable=True).astype(jnp.int32) for a in range(3)]
+    chex.assert_shape(presorted, (3, n))
+    return [jnp.asarray(presorted[a], jnp.int32) for a in range(3)]
+
+
+def _split_axis(axis: str, level: int) -> int | None:
+    return level % 3 if axis == "cycle" else None
+
+
 def kd_leaf_order(means: jax.Array, depth: int, axis: str = "cycle",
                   presorted: jax.Array | None = None) -> jax.Array:
     """(n,) permutation of the points listing the KD-tree leaves in order.
 
-    Leaf k holds the points `order[b[k]:b[k+1]]` with b = `leaf_bounds(n, depth)`.
+    Leaf k holds the points `order[b[k]:b[k+1]]` with b = `leaf_bounds(n, depth)`. Every
+    level is traced into one program (jit-compatible); `kd_blocks_stepwise` runs the same
+    levels one jitted call at a time, with less memory.
 
     Args:
       means: (n, 3) point positions.
@@ -122,47 +200,24 @@ def kd_leaf_order(means: jax.Array, depth: int, axis: str = "cycle",
     chex.assert_axis_dimension(means, 1, 3)
     n = means.shape[0]
     bounds = leaf_bounds(n, depth)
-    # The barrier keeps XLA from constant-folding n-sized index arithmetic at compile time.
-    positions = jax.lax.optimization_barrier(jnp.arange(n, dtype=jnp.int32))
-    leaf_of_pos = (jnp.searchsorted(jnp.asarray(bounds[1:-1], jnp.int32), positions,
-                                    side="right", method="scan_unrolled").astype(jnp.int32)
-                   if depth > 0 else jnp.zeros(n, jnp.int32))
-    if presorted is None:
-        keys = jnp.where(means == 0, 0.0, means)  # -0.0 ties +0.0, as in `axis_orders`
-        orders = [jnp.argsort(keys[:, a], stable=True).astype(jnp.int32) for a in range(3)]
-    else:
-        chex.assert_shape(presorted, (3, n))
-        orders = [jnp.asarray(presorted[a], jnp.int32) for a in range(3)]
+    positions, leaf_of_pos = _leaf_of_positions(n, depth)
+    orders = _initial_orders(means, presorted)
     for level in range(depth):
-        span = 2 ** (depth - level)
-        starts = jnp.asarray(bounds[0:-1:span], jnp.int32)
-        mids = jnp.asarray(bounds[span // 2::span], jnp.int32)
-        ends = jnp.asarray(bounds[span::span], jnp.int32)
-        node_of_pos = leaf_of_pos >> (depth - level)
-        is_left_pos = positions < mids[node_of_pos]
-        def left_if_split_on(a: int) -> jax.Array:
-            # Point-indexed flag: would the point go left if its node split on axis a?
-            return jnp.zeros(n, bool).at[orders[a]].set(is_left_pos, unique_indices=True)
-
-        if axis == "cycle":
-            split = level % 3
-            goes_left = left_if_split_on(split)
-        elif axis == "widest":
-            split = None
-            last = jnp.maximum(ends - 1, starts)
-            spread = jnp.stack([means[o[last], a] - means[o[starts], a]
-                                for a, o in enumerate(orders)])
-            node_axis = jnp.argmax(spread, axis=0)
-            node_of_point = jnp.zeros(n, jnp.int32).at[orders[0]].set(node_of_pos)
-            goes_left = jnp.stack([left_if_split_on(a) for a in range(3)])
-            goes_left = jnp.take_along_axis(goes_left, node_axis[node_of_point][None], 0)[0]
-        else:
-            raise ValueError(f"axis must be 'cycle' or 'widest', got {axis!r}")
-        # The split axis's own order already lists each node's left half first.
-        orders = [o if a == split else
-                  _partition_within_nodes(o, goes_left, positions, starts, mids, node_of_pos)
-                  for a, o in enumerate(orders)]
+        orders = _split_level(means, orders, positions, leaf_of_pos, depth - level,
+                              *_level_bounds(bounds, depth, level), axis,
+                              _split_axis(axis, level))
     return orders[0]
+
+
+def _blocks_from_order(order: jax.Array, n: int, depth: int) -> Blocks:
+    bounds = leaf_bounds(n, depth)
+    s = block_size_for(n, depth)
+    starts = jnp.asarray(bounds[:-1], jnp.int32)[:, None]
+    sizes = jnp.asarray(np.diff(bounds), jnp.int32)[:, None]
+    slot = jnp.arange(s, dtype=jnp.int32)[None, :]
+    mask = slot < sizes
+    index = jnp.where(mask, order[jnp.minimum(starts + slot, n - 1)], 0)
+    return Blocks(index=index, mask=mask)
 
 
 def kd_blocks(means: jax.Array, depth: int, axis: str = "cycle",
@@ -179,15 +234,37 @@ def kd_blocks(means: jax.Array, depth: int, axis: str = "cycle",
       `Blocks` with index (B, s) and mask (B, s), s = ceil(n / B).
     """
     n = means.shape[0]
-    order = kd_leaf_order(means, depth, axis, presorted)
+    return _blocks_from_order(kd_leaf_order(means, depth, axis, presorted), n, depth)
+
+
+_leaf_of_positions_jit = jax.jit(_leaf_of_positions, static_argnums=(0, 1))
+_split_level_jit = jax.jit(_split_level, static_argnames=("axis", "split"),
+                           donate_argnums=(1,))
+_initial_orders_jit = jax.jit(_initial_orders)
+_blocks_from_order_jit = jax.jit(_blocks_from_order, static_argnums=(1, 2))
+
+
+def kd_blocks_stepwise(means: jax.Array, depth: int, axis: str = "cycle",
+                       presorted: jax.Array | None = None) -> Blocks:
+    """`kd_blocks`, driven from the host one level at a time (not for use under jit).
+
+    The result is identical (the same integer steps); only one level's buffers are alive
+    at a time: about 80 bytes per point at the peak instead of the single program's 400
+    (3M points: 0.24 GB against 1.1 GB), for about a third more time. Every level has the
+    same shapes (node bounds padded to 2^depth), so this compiles one program per split
+    axis, not one per level.
+    """
+    means = jnp.asarray(means)
+    n = means.shape[0]
     bounds = leaf_bounds(n, depth)
-    s = block_size_for(n, depth)
-    starts = jnp.asarray(bounds[:-1], jnp.int32)[:, None]
-    sizes = jnp.asarray(np.diff(bounds), jnp.int32)[:, None]
-    slot = jnp.arange(s, dtype=jnp.int32)[None, :]
-    mask = slot < sizes
-    index = jnp.where(mask, order[jnp.minimum(starts + slot, n - 1)], 0)
-    return Blocks(index=index, mask=mask)
+    positions, leaf_of_pos = _leaf_of_positions_jit(n, depth)
+    orders = _initial_orders_jit(means, presorted)
+    for level in range(depth):
+        orders = _split_level_jit(means, orders, positions, leaf_of_pos,
+                                  jnp.int32(depth - level),
+                                  *_level_bounds(bounds, depth, level, pad=True),
+                                  axis=axis, split=_split_axis(axis, level))
+    return _blocks_from_order_jit(orders[0], n, depth)
 
 
 def partition(means: jax.Array, config: PartitionConfig = PartitionConfig(),

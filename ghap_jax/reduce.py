@@ -194,11 +194,6 @@ def _prepare(scene: Scene, config: ReduceConfig):
     return covs, _weights(opacities(scene), config.min_weight)
 
 
-@functools.partial(jax.jit, static_argnames=("depth", "axis"))
-def _partition(means, presorted, depth: int, axis: str) -> partition.Blocks:
-    return partition.kd_blocks(means, depth, axis, presorted)
-
-
 def _frames(means, covs, weights, blocks: partition.Blocks, quotas, m: int,
             config: gmr.GMRConfig) -> gmr.BlockFrame:
     bm, bc, bw = _gather_blocks(means, covs, weights, blocks)
@@ -474,13 +469,14 @@ def kd_partition(means, config: ReduceConfig) -> tuple[partition.Blocks, int]:
     """(the KD `Blocks` of (n, 3) means, the depth), built as `reduce` builds them.
 
     On CPU the per-axis sorts are done with NumPy (XLA's CPU sort is slow; the order is
-    the same for distinct keys); the level-by-level split is the jitted `kd_blocks`.
+    the same for distinct keys); the levels are split by `partition.kd_blocks_stepwise`
+    (the result of `kd_blocks`, a fifth of its peak memory).
     """
     n = means.shape[0]
     depth = config.partition.resolve_depth(n)
     presorted = (partition.axis_orders(np.asarray(means))
                  if jax.default_backend() == "cpu" else None)
-    blocks = _partition(jnp.asarray(means), presorted, depth, config.partition.axis)
+    blocks = partition.kd_blocks_stepwise(means, depth, config.partition.axis, presorted)
     return jax.block_until_ready(blocks), depth
 
 

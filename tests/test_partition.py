@@ -104,3 +104,16 @@ def test_no_retrace_for_same_shapes():
     rng = np.random.default_rng(0)
     for _ in range(3):
         fn(jnp.asarray(rng.normal(size=(500, 3)), jnp.float32))
+
+
+@pytest.mark.parametrize("axis", ["cycle", "widest"])
+@pytest.mark.parametrize("n,depth", [(152_746, 10), (1_000, 0), (1_001, 3), (37, 7)])
+def test_stepwise_equals_single_program(biker, axis, n, depth):
+    means = np.asarray(biker.means)[:n]
+    presorted = P.axis_orders(means)
+    one = jax.jit(P.kd_blocks, static_argnums=(1, 2))(jnp.asarray(means), depth, axis,
+                                                      presorted)
+    for pre in (presorted, None):
+        steps = P.kd_blocks_stepwise(means, depth, axis, pre)
+        np.testing.assert_array_equal(np.asarray(steps.index), np.asarray(one.index))
+        np.testing.assert_array_equal(np.asarray(steps.mask), np.asarray(one.mask))
