@@ -3,19 +3,20 @@
 The input's vertex rows are memory-mapped (`ghap_jax.io.ply.vertex_memmap`). One pass over
 them in chunks validates every Gaussian (the rules and messages of
 `ghap_jax.io.load_scene`) and keeps only the (n, 3) means; the KD partition is built from
-those alone. The blocks then go through `reduce.solve_batches`, the solver `reduce` uses,
-with a gatherer that reads each batch's rows from the mapping (in file order) and computes
-their covariances and weights; each finished batch gets its appearance from `reduce`'s
-`_assemble` and is appended to the output PLY, whose header (the exact count is known from
-the block quotas) comes first. `reduce` concatenates the same batches in memory. Pages read are dropped from the process after every chunk
-and batch, so resident memory is the means (during the partition), the block index, the
-loop state of every block (about 1 KB each) and one batch, not the file. The file is read
-once to validate and about three times more by the solver (first pass, the few blocks
-resumed, finish).
+those alone (`reduce.kd_partition`, level by level). The blocks then go through
+`reduce.reduced_batches`, the solver and appearance step `reduce` uses, with a gatherer
+that reads each batch's rows from the mapping (in file order) and hands them to
+`reduce.local_batch`, where the in-memory gatherer hands its rows too; each finished batch
+is appended to the output PLY, whose header (the exact count is known from the block
+quotas) comes first. Pages read are dropped from the process after every chunk and batch,
+so resident memory is the means and the partition's buffers (during the partition), the
+block index, the loop state of every block (about 1 KB each) and one batch, not the file.
+The file is read once to validate and about three times more by the solver (first pass,
+the few blocks resumed, finish).
 
-Batches, their padding and the order of every computation are those of `reduce`, so the
-output file equals `write_ply(reduce(read_scene(in_path), ...)[0], out_path)` byte for
-byte (with the same settings and validation).
+Batches, their padding, their shapes and the order of every computation are those of
+`reduce`, so the output file equals `write_scene(reduce(load_scene(in_path)[0], ...)[0],
+out_path)` byte for byte (with the same settings and validation; tests/test_stream.py).
 """
 
 from __future__ import annotations
