@@ -105,15 +105,14 @@ def axis_orders(means: np.ndarray) -> np.ndarray:
                      for a in range(3)]).astype(np.int32)
 
 
-def _leaf_of_positions(n: int, depth: int) -> tuple[jax.Array, jax.Array]:
-    """((n,) positions 0..n-1, (n,) the leaf each sorted position falls in)."""
+def _leaf_of_positions(positions: jax.Array, depth: int) -> jax.Array:
+    """(n,) the leaf each sorted position 0..n-1 (`positions`, an input or behind an
+    optimization barrier, so XLA does not constant-fold n-sized arithmetic) falls in."""
+    n = positions.shape[0]
     bounds = leaf_bounds(n, depth)
-    # The barrier keeps XLA from constant-folding n-sized index arithmetic at compile time.
-    positions = jax.lax.optimization_barrier(jnp.arange(n, dtype=jnp.int32))
-    leaf_of_pos = (jnp.searchsorted(jnp.asarray(bounds[1:-1], jnp.int32), positions,
-                                    side="right", method="scan_unrolled").astype(jnp.int32)
-                   if depth > 0 else jnp.zeros(n, jnp.int32))
-    return positions, leaf_of_pos
+    return (jnp.searchsorted(jnp.asarray(bounds[1:-1], jnp.int32), positions,
+                             side="right", method="scan_unrolled").astype(jnp.int32)
+            if depth > 0 else jnp.zeros(n, jnp.int32))
 
 
 def _level_bounds(bounds: np.ndarray, depth: int, level: int,
@@ -132,7 +131,7 @@ def _split_level(means, orders, positions, leaf_of_pos, shift, starts, mids, end
 
     Args:
       means: (n, 3); orders: three (n,) per-axis orders, each node's points contiguous.
-      positions, leaf_of_pos: see `_leaf_of_positions`; shift: depth - level.
+      positions: 0..n-1; leaf_of_pos: see `_leaf_of_positions`; shift: depth - level.
       starts, mids, ends: node bounds at this level (`_level_bounds`; any length that
         covers the level's nodes).
       axis: "cycle" (split on the static axis `split`) or "widest" (`split` None).
@@ -200,7 +199,8 @@ def kd_leaf_order(means: jax.Array, depth: int, axis: str = "cycle",
     chex.assert_axis_dimension(means, 1, 3)
     n = means.shape[0]
     bounds = leaf_bounds(n, depth)
-    positions, leaf_of_pos = _leaf_of_positions(n, depth)
+    positions = jax.lax.optimization_barrier(jnp.arange(n, dtype=jnp.int32))
+    leaf_of_pos = _leaf_of_positions(positions, depth)
     orders = _initial_orders(means, presorted)
     for level in range(depth):
         orders = _split_level(means, orders, positions, leaf_of_pos, depth - level,
@@ -237,7 +237,7 @@ def kd_blocks(means: jax.Array, depth: int, axis: str = "cycle",
     return _blocks_from_order(kd_leaf_order(means, depth, axis, presorted), n, depth)
 
 
-_leaf_of_positions_jit = jax.jit(_leaf_of_positions, static_argnums=(0, 1))
+_leaf_of_positions_jit = jax.jit(_leaf_of_positions, static_argnums=(1,))
 _split_level_jit = jax.jit(_split_level, static_argnames=("axis", "split"),
                            donate_argnums=(1,))
 _initial_orders_jit = jax.jit(_initial_orders)
@@ -257,7 +257,8 @@ def kd_blocks_stepwise(means: jax.Array, depth: int, axis: str = "cycle",
     means = jnp.asarray(means)
     n = means.shape[0]
     bounds = leaf_bounds(n, depth)
-    positions, leaf_of_pos = _leaf_of_positions_jit(n, depth)
+    positions = jnp.arange(n, dtype=jnp.int32)
+    leaf_of_pos = _leaf_of_positions_jit(positions, depth)
     orders = _initial_orders_jit(means, presorted)
     for level in range(depth):
         orders = _split_level_jit(means, orders, positions, leaf_of_pos,
