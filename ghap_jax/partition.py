@@ -238,8 +238,7 @@ def kd_blocks(means: jax.Array, depth: int, axis: str = "cycle",
 
 
 _leaf_of_positions_jit = jax.jit(_leaf_of_positions, static_argnums=(1,))
-_split_level_jit = jax.jit(_split_level, static_argnames=("axis", "split"),
-                           donate_argnums=(1,))
+_split_level_jit = jax.jit(_split_level, static_argnames=("axis", "split"))
 _initial_orders_jit = jax.jit(_initial_orders)
 _blocks_from_order_jit = jax.jit(_blocks_from_order, static_argnums=(1, 2))
 

@@ -235,6 +235,7 @@ def test_spz_round_trip(path, tmp_path):
     scene = load(path)
     out = tmp_path / "s.spz"
     write_scene(scene, out)
+    assert out.read_bytes()[4:8] == b"\0\0\0\0"  # gzip mtime 0: the same scene, the same bytes
     got = read_scene(out)
     assert got.count == scene.count and got.sh_degree == scene.sh_degree
     extent = np.abs(scene.means).max()

@@ -196,7 +196,7 @@ def encode_spz(scene: Scene) -> bytes:
     header = struct.pack("<IIIBBBB", MAGIC, 3, n, scene.sh_degree, bits, 0, 0)
     body = b"".join(a.astype(np.uint8).tobytes() for a in
                     (pos, alpha, colour, scales, _encode_quats_v3(quats), sh.reshape(n, k * 3)))
-    return gzip.compress(header + body, compresslevel=6)
+    return gzip.compress(header + body, compresslevel=6, mtime=0)  # reproducible bytes
 
 
 def write_spz(scene: Scene, path: str | os.PathLike) -> None:
