@@ -465,18 +465,32 @@ def reduced_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: Re
         yield ReducedBatch(reduced, stats, time.perf_counter() - t0)
 
 
+# Scenes of at least this many Gaussians build the KD tree level by level (less memory).
+# Below it the single program is kept: in one long test process (the whole suite) the
+# stepwise build's XLA compilation segfaulted, unexplained; fresh processes never did.
+STEPWISE_PARTITION_MIN = 1 << 21
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _partition(means, depth: int, axis: str, presorted) -> partition.Blocks:
+    return partition.kd_blocks(means, depth, axis, presorted)
+
+
 def kd_partition(means, config: ReduceConfig) -> tuple[partition.Blocks, int]:
     """(the KD `Blocks` of (n, 3) means, the depth), built as `reduce` builds them.
 
     On CPU the per-axis sorts are done with NumPy (XLA's CPU sort is slow; the order is
-    the same for distinct keys); the levels are split by `partition.kd_blocks_stepwise`
-    (the result of `kd_blocks`, a fifth of its peak memory).
+    the same for distinct keys). From STEPWISE_PARTITION_MIN points on, the levels are
+    split one jitted call at a time (`partition.kd_blocks_stepwise`: the same blocks, a
+    fifth of the peak memory); below it, by the single jitted `kd_blocks`.
     """
     n = means.shape[0]
     depth = config.partition.resolve_depth(n)
     presorted = (partition.axis_orders(np.asarray(means))
                  if jax.default_backend() == "cpu" else None)
-    blocks = partition.kd_blocks_stepwise(means, depth, config.partition.axis, presorted)
+    build = (partition.kd_blocks_stepwise if n >= STEPWISE_PARTITION_MIN
+             else _partition)
+    blocks = build(means, depth, config.partition.axis, presorted)
     return jax.block_until_ready(blocks), depth
 
 

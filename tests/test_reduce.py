@@ -10,7 +10,6 @@ import pytest
 
 from conftest import DONUT, SH3, load
 from ghap_jax import gmr
-from ghap_jax import partition as P
 from ghap_jax.partition import PartitionConfig
 from ghap_jax.scene import Scene, covariances, opacities
 
@@ -59,8 +58,7 @@ def test_same_seed_same_output_other_seed_differs(donut):
 
 def test_second_call_does_not_recompile(donut):
     R.reduce(donut, ratio=0.1)
-    jitted = (R._prepare, P._split_level_jit, P._blocks_from_order_jit, R._start_batch,
-              R._finish_batch, R._assemble)
+    jitted = (R._prepare, R._partition, R._start_batch, R._finish_batch, R._assemble)
     sizes = [f._cache_size() for f in jitted]
     moved = donut.replace(means=donut.means + 0.01)
     R.reduce(moved, ratio=0.1)
