@@ -18,8 +18,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import gmr, partition
-from ghap_jax.scene import (OPACITY_LOGIT_LIMIT, Scene, covariances, opacities,
-                            scale_rotation_from_covariances)
+from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, Scene, covariances, opacities,
+                            scale_rotation_from_covariances, take)
 
 MAX_UNION_OPACITY = 0.99
 
@@ -157,7 +157,8 @@ def projected_areas(log_scales: jax.Array) -> jax.Array:
     Args:
       log_scales: (n, 3) log standard deviations (scene units).
     """
-    s = jnp.exp(log_scales)
+    # Clamped as `covariances` clamps them, so hostile scales cannot overflow to inf.
+    s = jnp.exp(jnp.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
     pairs = s[:, 0] * s[:, 1] + s[:, 0] * s[:, 2] + s[:, 1] * s[:, 2]
     return (jnp.pi / 3.0) * pairs
 
@@ -226,11 +227,6 @@ def _prepare(scene: Scene, config: ReduceConfig):
     return covs, clustering_weights(scene, config.weight, config.min_weight)
 
 
-@functools.partial(jax.jit, static_argnames=("depth", "axis"))
-def _partition(means, presorted, depth: int, axis: str) -> partition.Blocks:
-    return partition.kd_blocks(means, depth, axis, presorted)
-
-
 def _frames(means, covs, weights, blocks: partition.Blocks, quotas, m: int,
             config: gmr.GMRConfig) -> gmr.BlockFrame:
     bm, bc, bw = _gather_blocks(means, covs, weights, blocks)
@@ -280,28 +276,55 @@ def _concat(parts):
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
+def _global_array(x, sharding: NamedSharding) -> jax.Array:
+    """A global array of host value `x` (the same on every process): each process puts only
+    the shards its own devices hold."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+
 class _Placement(NamedTuple):
-    """Where batches of blocks live: split over all local devices, or on the default one."""
+    """Where batches of blocks live: split over all devices, or on the default one.
+
+    With several processes (after `jax.distributed.initialize()`) the mesh spans every
+    process's devices; every process runs the same loop on the same host values, feeds
+    the shards of its own devices and gets every result back (an all-gather).
+    """
 
     blocks: NamedSharding | None
     replicated: NamedSharding | None
     devices: int
+    multiprocess: bool = False
 
     def put(self, tree, replicated: bool = False):
         sharding = self.replicated if replicated else self.blocks
-        return tree if sharding is None else jax.device_put(tree, sharding)
+        if sharding is None:
+            return tree
+        if self.multiprocess:
+            return jax.tree_util.tree_map(lambda x: _global_array(x, sharding), tree)
+        return jax.device_put(tree, sharding)
+
+    def get(self, tree):
+        """Results as arrays this process can read whole (a no-op on one process)."""
+        if not self.multiprocess:
+            return tree
+        from jax.experimental import multihost_utils
+
+        return jax.tree_util.tree_map(jnp.asarray,
+                                      multihost_utils.process_allgather(tree, tiled=True))
 
     def round_up(self, size: int) -> int:
         return -(-size // self.devices) * self.devices
 
 
 def _placement(shard: bool) -> _Placement:
-    devices = jax.local_devices()
+    multiprocess = jax.process_count() > 1
+    devices = jax.devices() if multiprocess else jax.local_devices()
     if not shard or len(devices) == 1:
         return _Placement(None, None, 1)
     mesh = Mesh(np.asarray(devices), ("blocks",))
     return _Placement(NamedSharding(mesh, PartitionSpec("blocks")),
-                      NamedSharding(mesh, PartitionSpec()), len(devices))
+                      NamedSharding(mesh, PartitionSpec()), len(devices), multiprocess)
 
 
 class Batch(NamedTuple):
@@ -323,10 +346,29 @@ class Batch(NamedTuple):
 Gather = Callable[[np.ndarray], Batch]
 
 
-def _gather_from(scene: Scene, covs, weights, blocks: partition.Blocks) -> Gather:
-    """The in-memory gatherer: whole arrays, the chosen blocks' rows of the index."""
-    means = jnp.asarray(scene.means)
-    return lambda sel: Batch(means, covs, weights, _take_blocks(blocks, sel), scene)
+def local_batch(rows: Scene, mask, config: ReduceConfig) -> Batch:
+    """The `Batch` of b blocks whose (b * s) rows, in block-slot order, are `rows`.
+
+    Both gatherers (memory and file) end here, so the solver and `_assemble` see the same
+    shapes and values either way and compile to the same programs: results are bitwise
+    the same whichever way the rows were fetched.
+
+    Args:
+      rows: the Gaussians of every slot of the batch (a padding slot holds any row).
+      mask: (b, s) bool, the real slots.
+      config: settings (clustering weights).
+    """
+    b, s = mask.shape
+    covs, weights = _prepare(rows, config)
+    local = partition.Blocks(jnp.arange(b * s, dtype=jnp.int32).reshape(b, s),
+                             jnp.asarray(mask))
+    return Batch(jnp.asarray(rows.means), covs, weights, local, rows)
+
+
+def _gather_from(scene: Scene, blocks: partition.Blocks, config: ReduceConfig) -> Gather:
+    """The in-memory gatherer: the chosen blocks' rows taken from the whole scene."""
+    return lambda sel: local_batch(take(scene, blocks.index[sel].reshape(-1)),
+                                   blocks.mask[sel], config)
 
 
 def solve_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: ReduceConfig,
@@ -338,7 +380,9 @@ def solve_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: Redu
     the end, in a batch padded to a power of two so its compilation is reused. Resuming
     from the saved loop state gives the same result as one uninterrupted run. With
     `config.shard` and several local devices, every batch is split over a 1-D mesh of
-    them along the block axis (blocks are independent, so results are identical).
+    them along the block axis (blocks are independent, so results are identical); after
+    `jax.distributed.initialize()` the mesh spans the devices of every process, each
+    process feeds its own devices' shards and every process gets all the results.
 
     Args:
       gather: maps (b,) block numbers to their `Batch` (rows from memory or a file).
@@ -361,7 +405,7 @@ def solve_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: Redu
         data = gather(sel)
         arrays = place.put((data.means, data.covs, data.weights), replicated=True)
         placed = place.put((data.blocks, quotas_j[sel]) + args)
-        return data, fn(*arrays, *placed, m, config.gmr)
+        return data, place.get(fn(*arrays, *placed, m, config.gmr))
 
     states = []
     for start in range(0, num_blocks + pad, batch):
@@ -462,17 +506,32 @@ def reduced_batches(gather: Gather, quotas: np.ndarray, keys, m: int, config: Re
         yield ReducedBatch(reduced, stats, time.perf_counter() - t0)
 
 
+# Scenes of at least this many Gaussians build the KD tree level by level (less memory).
+# Below it the single program is kept: in one long test process (the whole suite) the
+# stepwise build's XLA compilation segfaulted, unexplained; fresh processes never did.
+STEPWISE_PARTITION_MIN = 1 << 21
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _partition(means, depth: int, axis: str, presorted) -> partition.Blocks:
+    return partition.kd_blocks(means, depth, axis, presorted)
+
+
 def kd_partition(means, config: ReduceConfig) -> tuple[partition.Blocks, int]:
     """(the KD `Blocks` of (n, 3) means, the depth), built as `reduce` builds them.
 
     On CPU the per-axis sorts are done with NumPy (XLA's CPU sort is slow; the order is
-    the same for distinct keys); the level-by-level split is the jitted `kd_blocks`.
+    the same for distinct keys). From STEPWISE_PARTITION_MIN points on, the levels are
+    split one jitted call at a time (`partition.kd_blocks_stepwise`: the same blocks, a
+    fifth of the peak memory); below it, by the single jitted `kd_blocks`.
     """
     n = means.shape[0]
     depth = config.partition.resolve_depth(n)
     presorted = (partition.axis_orders(np.asarray(means))
                  if jax.default_backend() == "cpu" else None)
-    blocks = _partition(jnp.asarray(means), presorted, depth, config.partition.axis)
+    build = (partition.kd_blocks_stepwise if n >= STEPWISE_PARTITION_MIN
+             else _partition)
+    blocks = build(means, depth, config.partition.axis, presorted)
     return jax.block_until_ready(blocks), depth
 
 
@@ -544,13 +603,12 @@ def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None
     count = target_count(n, ratio, count)
     seconds: dict = {}
     t0 = time.perf_counter()
-    covs, weights = _prepare(scene, config)
     blocks, depth = kd_partition(scene.means, config)
     seconds["partition"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()
     quotas, m, keys = solve_plan(n, depth, count, config.seed)
-    gather = _gather_from(jax.tree_util.tree_map(jnp.asarray, scene), covs, weights, blocks)
+    gather = _gather_from(jax.tree_util.tree_map(jnp.asarray, scene), blocks, config)
     parts = list(reduced_batches(gather, quotas, keys, m, config, progress))
     reduced = _concat([p.scene for p in parts])
     seconds["assemble"] = sum(p.assemble_seconds for p in parts)

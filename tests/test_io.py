@@ -235,6 +235,7 @@ def test_spz_round_trip(path, tmp_path):
     scene = load(path)
     out = tmp_path / "s.spz"
     write_scene(scene, out)
+    assert out.read_bytes()[4:8] == b"\0\0\0\0"  # gzip mtime 0: the same scene, the same bytes
     got = read_scene(out)
     assert got.count == scene.count and got.sh_degree == scene.sh_degree
     extent = np.abs(scene.means).max()
@@ -338,3 +339,16 @@ def test_zero_scale_splat_is_invalid(tmp_path):
     path.write_bytes(bytes(raw))
     with pytest.raises(SceneFormatError, match="scales"):
         read_scene(path)
+
+
+def test_outputs_get_ordinary_permissions(tmp_path):
+    import os
+    import stat
+
+    out = tmp_path / "out.ply"
+    umask = os.umask(0o022)
+    try:
+        write_ply(load(SH3), out)
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644  # not mkstemp's 0600
