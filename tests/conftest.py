@@ -43,3 +43,20 @@ def donut():
 @pytest.fixture(scope="session")
 def sh3():
     return load(SH3)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fresh_jax_caches():
+    """Drop compiled programs after every test module.
+
+    A single process that compiled every module's programs (~370 tests) twice crashed inside
+    XLA's CPU compiler late in the run; each module on its own never did. Clearing keeps
+    the process's set of live executables to one module's.
+    """
+    yield
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
