@@ -122,7 +122,13 @@ def reference_loop(cost: str, preset: str) -> dict:
     t0 = time.perf_counter()
     for b in range(len(quotas)):
         rows = index[b][mask[b]]
-        res = reference.reduce_block(means[rows], covs[rows], weights[rows],
+        mu, cov = means[rows], covs[rows]
+        if cost == "frobenius" and g.frobenius_unit > 0:
+            # The cost in block units, restated: centred, lengths over k x the rms size.
+            w = weights[rows] / weights[rows].sum()
+            unit = g.frobenius_unit * np.sqrt(np.sum(w * np.trace(cov, axis1=1, axis2=2)) / 3)
+            mu, cov = (mu - w @ mu) / unit, cov / unit**2
+        res = reference.reduce_block(mu, cov, weights[rows],
                                      inits[b][:quotas[b]], cost=cost,
                                      moment=g.moment_matching, max_iters=g.max_iters,
                                      rtol=g.rtol, atol=g.atol)
