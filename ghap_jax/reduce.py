@@ -448,6 +448,10 @@ def _assemble(scene: Scene, blocks: partition.Blocks, result: gmr.BlockResult,
     members = jnp.where(blocks.mask, slot, num_blocks * m).reshape(-1)
     originals = blocks.index.reshape(-1)
     alpha = opacities(scene)[originals]
+    # Unused terms (the areas under the default rules) are dropped by XLA.
+    area = projected_areas(scene.log_scales)[originals]
+    merged_area = projected_areas(log_scales)
+    log_clear = jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY))
 
     def cluster_sum(values):
         sums = jax.ops.segment_sum(values, members, num_segments=num_blocks * m + 1)
@@ -460,15 +464,12 @@ def _assemble(scene: Scene, blocks: partition.Blocks, result: gmr.BlockResult,
         sh_rest = cluster_sum(w[:, None, None] * scene.sh_rest[originals])
         reduced = reduced.replace(sh_dc=sh_dc, sh_rest=sh_rest / wsum[:, None, None])
     if config.opacity != "nearest":
-        log_clear = cluster_sum(jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY)))
-        merged = jnp.clip(-jnp.expm1(log_clear), 1e-12, MAX_UNION_OPACITY)
+        merged = jnp.clip(-jnp.expm1(cluster_sum(log_clear)), 1e-12, MAX_UNION_OPACITY)
         if config.opacity == "ink":
-            ink = cluster_sum(clustering_weights(scene, "ink")[originals])
-            merged = jnp.clip(ink / projected_areas(log_scales), 1e-12, merged)
+            merged = jnp.clip(cluster_sum(alpha * area) / merged_area, 1e-12, merged)
         if config.opacity == "coverage":
-            area = projected_areas(scene.log_scales)[originals]
-            clear = cluster_sum(area * jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY)))
-            merged = jnp.clip(-jnp.expm1(clear / projected_areas(log_scales)), 1e-12, merged)
+            clear = cluster_sum(area * log_clear) / merged_area
+            merged = jnp.clip(-jnp.expm1(clear), 1e-12, merged)
         logit = jnp.clip(jnp.log(merged) - jnp.log1p(-merged), -OPACITY_LOGIT_LIMIT,
                          OPACITY_LOGIT_LIMIT)
         reduced = reduced.replace(opacity_logits=logit)
