@@ -31,7 +31,7 @@ def one(ratio: float, steps: int, views: int, heldout: int, size: int, eval_ever
     from ghap_jax import metrics
     from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
-    from ghap_jax.reduce import reduce
+    from ghap_jax import reduce
     from ghap_jax.refine import RefineConfig, evaluate, refine, teacher_views
 
     full = read_scene(BIKER)

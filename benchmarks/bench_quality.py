@@ -60,7 +60,7 @@ SPLAT_TRANSFORM_METHODS = {"splat-transform-d": "-d", "splat-transform-adaptive"
 
 def ghap_methods() -> dict[str, object]:
     """Name -> ReduceConfig of every GHAP row (each varies one rule of the default)."""
-    from ghap_jax.reduce import ReduceConfig
+    from ghap_jax import ReduceConfig
 
     base = ReduceConfig()
     rows = {
@@ -123,7 +123,8 @@ def one_scene(name: str, args) -> list[dict]:
     from ghap_jax import metrics
     from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
-    from ghap_jax.reduce import reduce, target_count
+    from ghap_jax import reduce
+    from ghap_jax.plan import target_count
     from ghap_jax.refine import RefineConfig, evaluate, refine, render_all, teacher_views
 
     path = SCENES[name]

@@ -43,7 +43,7 @@ def load_scene(path: Path):
 
 def scene_for(kind: str):
     """The full biker, or its 10% GHAP reduction (default settings)."""
-    from ghap_jax.reduce import reduce
+    from ghap_jax import reduce
     scene = load_scene(BIKER)
     if kind == "full":
         return scene

@@ -64,7 +64,7 @@ def worker(mode: str, src: Path, out: Path) -> dict:
 
 
 def _reduce_once(mode: str, src: Path, out: Path) -> dict:
-    from ghap_jax.stream import reduce_file
+    from ghap_jax import reduce_file
 
     if mode == "stream":
         result = reduce_file(src, out, ratio=RATIO)
@@ -73,7 +73,7 @@ def _reduce_once(mode: str, src: Path, out: Path) -> dict:
         seconds = dict(info.seconds)
     else:
         from ghap_jax.io import read_scene, write_ply
-        from ghap_jax.reduce import reduce
+        from ghap_jax import reduce
 
         t0 = time.perf_counter()
         scene = read_scene(src)

@@ -37,7 +37,7 @@ def _progress(stage: str):
 
 def main() -> None:
     from ghap_jax.io import write_scene
-    from ghap_jax.reduce import reduce
+    from ghap_jax import reduce
     from ghap_jax.refine import RefineConfig, evaluate, load_image_views, refine
     from ghap_jax.scene import Scene
 

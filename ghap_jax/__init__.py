@@ -1,11 +1,12 @@
 """ghap_jax: compact trained 3D Gaussian Splatting scenes with GHAP, in JAX."""
 
-from ghap_jax import baselines, gmr, partition
+from ghap_jax import baselines, functional, gmr, partition
 from ghap_jax.baselines import BaselineConfig, BaselineInfo, prune
 from ghap_jax.gmr import GMRConfig
 from ghap_jax.io import SceneFormatError, read_ply, read_scene, read_splat, write_ply, write_scene
 from ghap_jax.partition import PartitionConfig
-from ghap_jax.reduce import ReduceConfig, ReduceInfo, reduce, reduce_mixture
+from ghap_jax.plan import ReduceConfig
+from ghap_jax.driver import FileReduceInfo, ReduceInfo, reduce, reduce_file
 from ghap_jax.scene import (
     Scene,
     covariances,
@@ -16,7 +17,6 @@ from ghap_jax.scene import (
     scale_rotation_from_covariances,
     take,
 )
-from ghap_jax.stream import FileReduceInfo, reduce_file
 
 __all__ = [
     "BaselineConfig",
@@ -31,6 +31,7 @@ __all__ = [
     "baselines",
     "covariances",
     "covariances_from",
+    "functional",
     "gmr",
     "opacities",
     "partition",
@@ -41,7 +42,6 @@ __all__ = [
     "read_splat",
     "reduce",
     "reduce_file",
-    "reduce_mixture",
     "rotmat_to_quat",
     "scale_rotation_from_covariances",
     "take",

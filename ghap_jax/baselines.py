@@ -1,4 +1,4 @@
-"""Baseline reducers to measure GHAP against, called like `ghap_jax.reduce.reduce`.
+"""Baseline reducers to measure GHAP against, called like `ghap_jax.reduce`.
 
 Every method keeps a subset of the input's Gaussians unchanged (no merging), exactly the
 requested count, in their original order (sorted indices), extras included:
@@ -31,7 +31,7 @@ import numpy as np
 
 from ghap_jax import splat
 from ghap_jax.cameras import Camera, orbit_cameras
-from ghap_jax.reduce import target_count
+from ghap_jax.plan import target_count
 from ghap_jax.scene import Scene, take
 
 METHODS = ("random", "opacity", "opacity_volume", "significance")

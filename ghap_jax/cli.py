@@ -63,7 +63,7 @@ def _reduce_with_progress(scene, config, **amount):
     """`ghap_jax.reduce` (a ReduceConfig) or `ghap_jax.baselines.prune` (a BaselineConfig)
     with a progress bar (blocks, or significance views) on stderr when it is a terminal."""
     from ghap_jax.baselines import BaselineConfig, prune
-    from ghap_jax.reduce import reduce
+    from ghap_jax.driver import reduce
 
     run, unit = (prune, "view") if isinstance(config, BaselineConfig) else (reduce, "block")
     with _progress_bar(unit) as progress:
@@ -158,7 +158,7 @@ def _baseline_config(args: argparse.Namespace):
 def _reduce_config(args: argparse.Namespace):
     """ReduceConfig for --method ghap (the default); BaselineConfig for the baselines."""
     from ghap_jax.partition import PartitionConfig
-    from ghap_jax.reduce import ReduceConfig
+    from ghap_jax.plan import ReduceConfig
 
     extra = [_option(d) for d in SIGNIFICANCE_OPTIONS if getattr(args, d) is not None]
     if extra and args.method != "significance":
@@ -205,7 +205,7 @@ def _check_amount(args: argparse.Namespace) -> None:
 
 def _reduce_scene(args: argparse.Namespace, scene, inp: Path, config):
     """Reduce `scene` by the parsed --ratio/--count with a progress bar: (scene, info)."""
-    from ghap_jax.reduce import target_count
+    from ghap_jax.plan import target_count
 
     try:
         count = target_count(scene.count, args.ratio, args.count)
@@ -247,7 +247,7 @@ def _stream_wanted(args: argparse.Namespace, inp: Path, out: Path, config) -> bo
 def _reduce_streamed(args: argparse.Namespace, inp: Path, out: Path, config):
     """`ghap_jax.stream.reduce_file` with a progress bar: its FileReduceInfo."""
     from ghap_jax.io import SceneFormatError
-    from ghap_jax.stream import reduce_file
+    from ghap_jax.driver import reduce_file
 
     with _progress_bar("block") as progress:
         try:
@@ -340,7 +340,8 @@ def _method_report(info, config) -> tuple[dict, str]:
 def cmd_demo(args: argparse.Namespace) -> int:
     from ghap_jax.demo import procedural_scene
     from ghap_jax.io import write_scene
-    from ghap_jax.reduce import ReduceConfig, reduce
+    from ghap_jax.driver import reduce
+    from ghap_jax.plan import ReduceConfig
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -39,7 +39,7 @@ def test_reduce_json_and_output(tmp_path, capsys):
 
 
 def test_reduce_weight_and_opacity_options(tmp_path, capsys):
-    from ghap_jax.reduce import ReduceConfig, reduce
+    from ghap_jax import ReduceConfig, reduce
 
     out = tmp_path / "ink.ply"
     assert run("reduce", SH3, out, "--count", 700, "--weight", "ink", "--opacity", "ink",
@@ -121,7 +121,7 @@ def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(importlib.import_module("ghap_jax.reduce"), "reduce", interrupted)
+    monkeypatch.setattr(importlib.import_module("ghap_jax.driver"), "reduce", interrupted)
     out = tmp_path / "out.ply"
     assert run("reduce", SH3, out, "--ratio", 0.5) == 130
     assert not out.exists()

@@ -8,7 +8,7 @@ import json
 from conftest import DONUT
 from test_cli import _nan_ply
 
-from ghap_jax import cli, stream
+from ghap_jax import cli, driver
 from ghap_jax.io import read_scene
 
 
@@ -80,9 +80,8 @@ def test_drop_reports_the_count(tmp_path, capsys):
 def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
-        yield  # a generator, like the real one
 
-    monkeypatch.setattr(stream, "reduced_batches", interrupted)
+    monkeypatch.setattr(driver, "reduce_rows_jit", interrupted)
     existing = tmp_path / "keep.ply"
     existing.write_bytes(b"precious")
     assert run("reduce", DONUT, tmp_path / "out.ply", "--ratio", 0.1, "--stream") == 130

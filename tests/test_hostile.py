@@ -14,10 +14,10 @@ import plyfile
 import pytest
 from conftest import DONUT, load
 
-from ghap_jax import stream
+from ghap_jax import driver
+from ghap_jax import ReduceConfig, reduce
 from ghap_jax.gmr import GMRConfig
 from ghap_jax.io import SceneFormatError, load_scene, read_scene, write_ply
-from ghap_jax.reduce import ReduceConfig, reduce
 from ghap_jax.scene import (
     LOG_SCALE_LIMIT,
     OPACITY_LOGIT_LIMIT,
@@ -131,7 +131,7 @@ def _hostile_file(path: Path) -> Path:
 def test_hostile_file_streamed_equals_in_memory(tmp_path, cost):
     src = _hostile_file(tmp_path / "hostile.ply")
     got, want = tmp_path / "s.ply", tmp_path / "m.ply"
-    info = stream.reduce_file(src, got, count=300, config=CONFIGS[cost], chunk_rows=700)
+    info = driver.reduce_file(src, got, count=300, config=CONFIGS[cost], chunk_rows=700)
     scene, dropped = load_scene(src)
     assert dropped == 0 and info.dropped == 0 and info.streamed
     write_ply(reduce(scene, count=300, config=CONFIGS[cost])[0], want)
@@ -148,9 +148,9 @@ def test_zero_rotations_in_a_file(tmp_path):
     src = _write(tmp_path / "zero_rot.ply", rows)
     out = tmp_path / "out.ply"
     with pytest.raises(SceneFormatError, match="2 Gaussians with rotations with zero norm"):
-        stream.reduce_file(src, out, ratio=0.1)
+        driver.reduce_file(src, out, ratio=0.1)
     assert not out.exists()
-    info = stream.reduce_file(src, out, ratio=0.1, on_invalid="drop")
+    info = driver.reduce_file(src, out, ratio=0.1, on_invalid="drop")
     assert info.dropped == 2 and info.reduce.input_count == N - 2  # 1e-30 is a rotation
 
 
@@ -176,7 +176,7 @@ def test_lying_headers_give_one_line_errors_and_no_output(tmp_path, case):
     src = tmp_path / "lie.ply"
     src.write_bytes(raw[:end].replace(old, new, 1) + raw[end:])
     for read in (lambda: load_scene(src),
-                 lambda: stream.reduce_file(src, tmp_path / "out.ply", ratio=0.1)):
+                 lambda: driver.reduce_file(src, tmp_path / "out.ply", ratio=0.1)):
         with pytest.raises(SceneFormatError) as err:
             read()
         text = str(err.value)

@@ -26,8 +26,8 @@ if procs > 1:
     jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processes=procs,
                                process_id=rank, initialization_timeout=120)
 from ghap_jax.io import read_scene, write_ply
-from ghap_jax.reduce import ReduceConfig, reduce
-from ghap_jax.stream import reduce_file
+from ghap_jax import ReduceConfig, reduce
+from ghap_jax import reduce_file
 config = ReduceConfig(batch_size=30)
 reduced, info = reduce(read_scene(src), ratio=0.1, config=config)
 write_ply(reduced, out + ".memory.ply")

@@ -17,7 +17,7 @@ SCRIPT = r"""
 import json, sys
 import jax, numpy as np
 from ghap_jax.io import read_scene
-from ghap_jax.reduce import ReduceConfig, reduce
+from ghap_jax import ReduceConfig, reduce
 from ghap_jax.gmr import GMRConfig
 from ghap_jax.scene import covariances
 assert jax.device_count() == 4, jax.devices()

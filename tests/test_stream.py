@@ -12,10 +12,9 @@ import plyfile
 import pytest
 from conftest import BIKER, DONUT, SH3, load
 
-from ghap_jax import stream
+from ghap_jax import ReduceConfig, driver, reduce
 from ghap_jax.gmr import GMRConfig
 from ghap_jax.io import SceneFormatError, load_scene, read_scene, write_ply, write_scene
-from ghap_jax.reduce import ReduceConfig, reduce
 from ghap_jax.scene import take
 
 SMALL_BATCHES = ReduceConfig(batch_size=48)
@@ -52,7 +51,7 @@ def biker_subset(tmp_path_factory):
 def test_streamed_file_equals_in_memory_file(tmp_path, biker_subset, which, amount, config):
     path = {"donut": DONUT, "biker": biker_subset, "sh3": SH3}[which]
     got, want = tmp_path / "streamed.ply", tmp_path / "memory.ply"
-    info = stream.reduce_file(path, got, config=config, chunk_rows=7_000, **amount)
+    info = driver.reduce_file(path, got, config=config, chunk_rows=7_000, **amount)
     ref_info, _ = _in_memory(path, want, config=config, **amount)
     assert info.streamed and info.dropped == 0
     assert info.reduce.output_count == ref_info.output_count == read_scene(got).count
@@ -90,7 +89,7 @@ def broken_ply(tmp_path):
 def test_invalid_rows_error_leaves_no_output(tmp_path, broken_ply):
     out = tmp_path / "out.ply"
     with pytest.raises(SceneFormatError, match="NaN or infinite means") as err:
-        stream.reduce_file(broken_ply, out, ratio=0.1, chunk_rows=1_000)
+        driver.reduce_file(broken_ply, out, ratio=0.1, chunk_rows=1_000)
     message = str(err.value)
     assert str(broken_ply) in message and "\n" not in message and "first at index 10" in message
     assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.ply"]
@@ -98,7 +97,7 @@ def test_invalid_rows_error_leaves_no_output(tmp_path, broken_ply):
 
 def test_invalid_rows_dropped_as_in_memory(tmp_path, broken_ply):
     got, want = tmp_path / "streamed.ply", tmp_path / "memory.ply"
-    info = stream.reduce_file(broken_ply, got, count=333, on_invalid="drop", chunk_rows=1_000,
+    info = driver.reduce_file(broken_ply, got, count=333, on_invalid="drop", chunk_rows=1_000,
                               config=SMALL_BATCHES)
     ref_info, dropped = _in_memory(broken_ply, want, on_invalid="drop", count=333,
                                    config=SMALL_BATCHES)
@@ -113,7 +112,7 @@ def test_all_invalid_is_an_error(tmp_path):
     path = tmp_path / "allbad.ply"
     _write_rows(path, rows)
     with pytest.raises(SceneFormatError, match="no valid Gaussians"):
-        stream.reduce_file(path, tmp_path / "out.ply", ratio=0.5, on_invalid="drop")
+        driver.reduce_file(path, tmp_path / "out.ply", ratio=0.5, on_invalid="drop")
     assert not (tmp_path / "out.ply").exists()
 
 
@@ -126,7 +125,7 @@ def test_other_formats_fall_back_to_memory(tmp_path, src_suffix, out_suffix):
     else:
         write_scene(load(DONUT), src)
     got, want = tmp_path / f"streamed{out_suffix}", tmp_path / f"memory{out_suffix}"
-    info = stream.reduce_file(src, got, ratio=0.05)
+    info = driver.reduce_file(src, got, ratio=0.05)
     ref_info, _ = _in_memory(src, want, ratio=0.05)
     assert not info.streamed
     assert info.reduce.output_count == ref_info.output_count == 2_281
@@ -138,7 +137,7 @@ def test_ascii_ply_falls_back_to_memory(tmp_path):
     plyfile.PlyData([plyfile.PlyElement.describe(_donut_rows(2_000), "vertex")],
                     text=True).write(str(src))
     got, want = tmp_path / "a.ply", tmp_path / "b.ply"
-    info = stream.reduce_file(src, got, count=200)
+    info = driver.reduce_file(src, got, count=200)
     _in_memory(src, want, count=200)
     assert not info.streamed and got.read_bytes() == want.read_bytes()
 
@@ -147,29 +146,27 @@ class Boom(RuntimeError):
     pass
 
 
-def _fail_after_first_batch(real):
-    def batches(*args, **kwargs):
-        it = real(*args, **kwargs)
-        yield next(it)  # one batch reaches the file, then the solver fails
-        raise Boom("solver failed")
+def _fail_after_first_batches(real, error):
+    calls = []
 
-    return batches
+    def program(*args, **kwargs):
+        calls.append(1)
+        if len(calls) > 2:  # a batch has reached the file, then the solver fails
+            raise error("solver failed")
+        return real(*args, **kwargs)
+
+    return program
 
 
 @pytest.mark.parametrize("error", [Boom, KeyboardInterrupt])
 def test_failing_solver_leaves_no_partial_output(tmp_path, monkeypatch, error):
-    real = stream.reduced_batches
-    if error is Boom:
-        monkeypatch.setattr(stream, "reduced_batches", _fail_after_first_batch(real))
-    else:
-        def interrupted(*args, **kwargs):
-            raise KeyboardInterrupt
-        monkeypatch.setattr(stream, "_write_batches", interrupted)
+    monkeypatch.setattr(driver, "reduce_rows_jit",
+                        _fail_after_first_batches(driver.reduce_rows_jit, error))
     fresh, existing = tmp_path / "fresh.ply", tmp_path / "existing.ply"
     existing.write_bytes(b"precious")
     for out in (fresh, existing):
         with pytest.raises(error):
-            stream.reduce_file(DONUT, out, ratio=0.1, config=SMALL_BATCHES)
+            driver.reduce_file(DONUT, out, ratio=0.1, config=SMALL_BATCHES)
     assert not fresh.exists()
     assert existing.read_bytes() == b"precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["existing.ply"]
@@ -179,26 +176,26 @@ def test_requests_that_cannot_be_met(tmp_path):
     out = tmp_path / "out.ply"
     for amount in ({"ratio": 1.0}, {"ratio": 0.0}, {"count": 45_625}, {"count": 0}):
         with pytest.raises(ValueError, match="ratio must be|count must be"):
-            stream.reduce_file(DONUT, out, **amount)
+            driver.reduce_file(DONUT, out, **amount)
     with pytest.raises(ValueError, match="overwrite the input"):
-        stream.reduce_file(DONUT, DONUT, ratio=0.1)
+        driver.reduce_file(DONUT, DONUT, ratio=0.1)
     with pytest.raises(SceneFormatError, match="no such file"):
-        stream.reduce_file(tmp_path / "missing.ply", out, ratio=0.1)
+        driver.reduce_file(tmp_path / "missing.ply", out, ratio=0.1)
     bad = tmp_path / "junk.ply"
     bad.write_bytes(b"\x00not a ply at all")
     with pytest.raises(SceneFormatError, match="not a PLY file"):
-        stream.reduce_file(bad, out, ratio=0.1)
+        driver.reduce_file(bad, out, ratio=0.1)
     lie = tmp_path / "lie.ply"
     lie.write_bytes(DONUT.read_bytes().replace(b"element vertex 45624",
                                                b"element vertex 1000000000000", 1))
     with pytest.raises(SceneFormatError, match="truncated or lying header"):
-        stream.reduce_file(lie, out, ratio=0.1)
+        driver.reduce_file(lie, out, ratio=0.1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.ply", "lie.ply"]
 
 
 def test_progress_reports_every_block(tmp_path):
     seen = []
-    info = stream.reduce_file(DONUT, tmp_path / "o.ply", ratio=0.1, config=SMALL_BATCHES,
+    info = driver.reduce_file(DONUT, tmp_path / "o.ply", ratio=0.1, config=SMALL_BATCHES,
                               progress=lambda done, total: seen.append((done, total)))
     total = info.reduce.num_blocks
     assert seen[-1] == (total, total) and len(seen) == -(-total // 48)
@@ -214,7 +211,7 @@ def test_kl_default_config_on_biker_file_is_finite(tmp_path, biker_subset):
     _write_rows(src, rows)
     got, want = tmp_path / "s.ply", tmp_path / "m.ply"
     config = ReduceConfig(gmr=GMRConfig(cost="kl", covariance_update="moment"))
-    stream.reduce_file(src, got, ratio=0.1, config=config)
+    driver.reduce_file(src, got, ratio=0.1, config=config)
     _in_memory(src, want, ratio=0.1, config=config)
     assert got.read_bytes() == want.read_bytes()
     out = read_scene(got)

@@ -1,0 +1,99 @@
+"""Appearance of merged Gaussians: colour, opacity, scale and rotation (ALGORITHM.md §4-5).
+
+`assemble` turns the solver's per-block components back into 3DGS parameters: scales and
+rotations from the merged covariances, colour and opacity by the configured rules from the
+cluster's members, everything else (extras included) from each component's donor, the
+member cheapest to it under the cost. Pure and jit-compatible; rules are static strings.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ghap_jax import gmr
+from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, Scene, opacities,
+                            scale_rotation_from_covariances)
+
+MAX_UNION_OPACITY = 0.99
+
+
+def projected_areas(log_scales: jax.Array) -> jax.Array:
+    """(n,) mean projected area pi/3 (s1 s2 + s1 s3 + s2 s3) of 1-sigma ellipsoids.
+
+    Args:
+      log_scales: (n, 3) log standard deviations (scene units).
+    """
+    # Clamped as `covariances` clamps them, so hostile scales cannot overflow to inf.
+    s = jnp.exp(jnp.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
+    pairs = s[:, 0] * s[:, 1] + s[:, 0] * s[:, 2] + s[:, 1] * s[:, 2]
+    return (jnp.pi / 3.0) * pairs
+
+
+def clustering_weights(scene: Scene, weight: str, min_opacity: float = 0.0) -> jax.Array:
+    """(n,) weight of every Gaussian: "opacity", or "ink" (opacity x `projected_areas`).
+
+    The opacity is floored at `min_opacity` first, so fully transparent Gaussians can still
+    count; the ink weight scales with the scene's units squared, which changes no
+    barycentre.
+    """
+    alpha = jnp.maximum(opacities(scene), min_opacity)
+    if weight == "ink":
+        return alpha * projected_areas(scene.log_scales)
+    return alpha
+
+
+def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: str,
+             opacity: str, weight: str, min_variance: float) -> Scene:
+    """The b * m merged Gaussians of b solved blocks whose rows are `rows`, in slot order.
+
+    Args:
+      rows: the (b * s) Gaussians of the blocks in block-slot order (padding slots hold
+        any row).
+      mask: (b, s) bool, the real slots.
+      result: the blocks' `gmr.BlockResult`, leading axis b, m component slots each.
+      colour, opacity, weight, min_variance: the rules (see `plan.ReduceConfig`).
+
+    Returns:
+      a Scene of b * m Gaussians (component j of block k at row k * m + j; unused slots
+      hold junk the caller drops), extras copied from each component's donor.
+    """
+    num_blocks, s = mask.shape
+    m = result.means.shape[1]
+    log_scales, quats = scale_rotation_from_covariances(result.covs.reshape(-1, 3, 3),
+                                                        min_variance=min_variance)
+    donor = (jnp.arange(num_blocks)[:, None] * s + result.nearest).reshape(-1)
+    reduced = jax.tree_util.tree_map(lambda leaf: leaf[donor], rows)
+    reduced = reduced.replace(means=result.means.reshape(-1, 3), log_scales=log_scales,
+                              quats=quats)
+    if colour == "nearest" and opacity == "nearest":
+        return reduced
+    # Cluster of every row as a slot index into b * m; padding goes to a dropped segment.
+    slot = jnp.arange(num_blocks)[:, None] * m + result.assignment
+    members = jnp.where(mask, slot, num_blocks * m).reshape(-1)
+    alpha = opacities(rows)
+    # Unused terms (the areas under the default rules) are dropped by XLA.
+    area = projected_areas(rows.log_scales)
+    merged_area = projected_areas(log_scales)
+    log_clear = jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY))
+
+    def cluster_sum(values):
+        return jax.ops.segment_sum(values, members, num_segments=num_blocks * m + 1)[:-1]
+
+    if colour == "blend":
+        w = clustering_weights(rows, weight)
+        wsum = jnp.maximum(cluster_sum(w), 1e-30)
+        sh_dc = cluster_sum(w[:, None] * rows.sh_dc) / wsum[:, None]
+        sh_rest = cluster_sum(w[:, None, None] * rows.sh_rest)
+        reduced = reduced.replace(sh_dc=sh_dc, sh_rest=sh_rest / wsum[:, None, None])
+    if opacity != "nearest":
+        merged = jnp.clip(-jnp.expm1(cluster_sum(log_clear)), 1e-12, MAX_UNION_OPACITY)
+        if opacity == "ink":
+            merged = jnp.clip(cluster_sum(alpha * area) / merged_area, 1e-12, merged)
+        if opacity == "coverage":
+            clear = cluster_sum(area * log_clear) / merged_area
+            merged = jnp.clip(-jnp.expm1(clear), 1e-12, merged)
+        logit = jnp.clip(jnp.log(merged) - jnp.log1p(-merged), -OPACITY_LOGIT_LIMIT,
+                         OPACITY_LOGIT_LIMIT)
+        reduced = reduced.replace(opacity_logits=logit)
+    return reduced

@@ -1,0 +1,405 @@
+"""The one host driver of a GHAP reduction: Source -> batches of blocks -> solve -> Sink.
+
+`run` plans once (`plan.make_plan`), partitions the source's means into KD blocks (or takes
+a precomputed partition), then walks the blocks in batches of `config.batch_size`: each
+batch's rows are gathered on the host from the source, sent to the device(s) and reduced by
+one jitted program (`functional.reduce_rows`: weights, frames, loops, filling, appearance),
+whose merged Gaussians go to the sink. The next batch is gathered while the device works on
+the previous one. Shapes are bucketed (`plan`), so scenes of other sizes reuse the program.
+
+`reduce` (memory -> memory), `reduce_file` (file -> file, streamed between a memory-mapped
+.ply and a .ply being appended to, otherwise read whole) and `reduce_path` (the CLI's entry
+point) are thin adapters over `run`, so every path gives the same Gaussians, byte for byte
+in the output file.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+from pathlib import Path
+from typing import Callable, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ghap_jax import partition
+from ghap_jax.functional import BlockStats, pad_blocks, reduce_rows_jit
+from ghap_jax.io import load_scene, write_scene
+from ghap_jax.io._common import check_on_invalid, fail
+from ghap_jax.io.ply import vertex_memmap
+from ghap_jax.plan import Allocation, Plan, ReduceConfig, block_quotas, make_plan
+from ghap_jax.scene import Scene
+from ghap_jax.sinks import MemorySink, ply_sink
+from ghap_jax.sources import CHUNK_ROWS, MemorySource, PlyMapSource
+
+Progress = Callable[[int, int], None]
+
+
+class Source(Protocol):
+    count: int
+    dropped: int
+
+    def means(self) -> np.ndarray: ...
+
+    def rows(self, index: np.ndarray) -> Scene: ...
+
+
+class Sink(Protocol):
+    def begin(self, count: int) -> None: ...
+
+    def append(self, rows: Scene) -> None: ...
+
+    def finish(self) -> None: ...
+
+
+class ReduceInfo(NamedTuple):
+    """What a reduction did.
+
+    Attributes:
+      input_count, output_count: Gaussians in and out.
+      depth, num_blocks, block_size: the KD-tree used (block_size is the padded s).
+      iterations_mean, iterations_max: rounds per non-empty block.
+      objective: final CTD objective summed over blocks (opacity-weighted).
+      reseeded: empty components re-seeded, over all blocks and rounds.
+      unconverged_blocks: blocks that stopped at the iteration cap.
+      seconds: wall time per stage: "partition", "solve" (the batches' programs, with
+        their compilation on a first call), "assemble" (host work on the results: cutting
+        the used slots, the sink), "total".
+      filled: components left empty by the loop and filled from the heaviest members.
+    """
+
+    input_count: int
+    output_count: int
+    depth: int
+    num_blocks: int
+    block_size: int
+    iterations_mean: float
+    iterations_max: int
+    objective: float
+    reseeded: int
+    unconverged_blocks: int
+    seconds: dict
+    filled: int = 0
+
+
+class FileReduceInfo(NamedTuple):
+    """What `reduce_file` did.
+
+    Attributes:
+      reduce: the reduction's `ReduceInfo`; its `seconds` also hold "read" (the
+        validation pass, or the whole read when not streamed) and "write".
+      dropped: invalid Gaussians dropped (on_invalid="drop").
+      streamed: False when the input or output format made it read the scene whole.
+    """
+
+    reduce: ReduceInfo
+    dropped: int
+    streamed: bool
+
+
+# --------------------------------------------------------------------------- partition
+
+# Scenes of at least this many Gaussians build the KD tree level by level (less memory).
+# Below it the single program is kept: in one long test process (the whole suite) the
+# stepwise build's XLA compilation segfaulted, unexplained; fresh processes never did.
+STEPWISE_PARTITION_MIN = 1 << 21
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _partition(means, depth: int, axis: str, presorted) -> partition.Blocks:
+    return partition.kd_blocks(means, depth, axis, presorted)
+
+
+def kd_partition(means: np.ndarray, depth: int, axis: str) -> partition.Blocks:
+    """The KD `Blocks` of (n, 3) host means, as host arrays, built as `reduce` builds them.
+
+    On CPU the per-axis sorts are done with NumPy (XLA's CPU sort is slow; the order is
+    the same for distinct keys). From STEPWISE_PARTITION_MIN points on, the levels are
+    split one jitted call at a time (`partition.kd_blocks_stepwise`: the same blocks, a
+    fifth of the peak memory); below it, by the single jitted `kd_blocks`.
+    """
+    presorted = (partition.axis_orders(means) if jax.default_backend() == "cpu" else None)
+    build = partition.kd_blocks_stepwise if means.shape[0] >= STEPWISE_PARTITION_MIN \
+        else _partition
+    blocks = build(means, depth, axis, presorted)
+    return partition.Blocks(np.asarray(blocks.index), np.asarray(blocks.mask))
+
+
+# --------------------------------------------------------------------------- placement
+
+def _global_array(x, sharding: NamedSharding) -> jax.Array:
+    """A global array of host value `x` (the same on every process): each process puts only
+    the shards its own devices hold."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+
+class _Placement(NamedTuple):
+    """Where batches of blocks live: split over all devices, or on the default one.
+
+    With several processes (after `jax.distributed.initialize()`) the mesh spans every
+    process's devices; every process runs the same loop on the same host values, feeds
+    the shards of its own devices and gets every result back (an all-gather).
+    """
+
+    blocks: NamedSharding | None
+    devices: int
+    multiprocess: bool = False
+
+    def put(self, tree):
+        if self.blocks is None:
+            return jax.device_put(tree)
+        if self.multiprocess:
+            return jax.tree_util.tree_map(lambda x: _global_array(x, self.blocks), tree)
+        return jax.device_put(tree, self.blocks)
+
+    def get(self, tree):
+        """Results as host arrays (all-gathered from every process when there are several)."""
+        if self.multiprocess:
+            from jax.experimental import multihost_utils
+
+            tree = multihost_utils.process_allgather(tree, tiled=True)
+        return jax.tree_util.tree_map(np.asarray, tree)
+
+    def round_up(self, size: int) -> int:
+        return -(-size // self.devices) * self.devices
+
+
+def _placement(shard: bool) -> _Placement:
+    multiprocess = jax.process_count() > 1
+    devices = jax.devices() if multiprocess else jax.local_devices()
+    if not shard or len(devices) == 1:
+        return _Placement(None, 1)
+    mesh = Mesh(np.asarray(devices), ("blocks",))
+    return _Placement(NamedSharding(mesh, PartitionSpec("blocks")), len(devices), multiprocess)
+
+
+# --------------------------------------------------------------------------- the loop
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _block_keys(seed, num_blocks: int) -> jax.Array:
+    # The seed is traced, so a new seed reuses the program.
+    return jax.random.split(jax.random.PRNGKey(seed), num_blocks)
+
+
+def batch_blocks(config: ReduceConfig, num_blocks: int, devices: int = 1) -> int:
+    """Blocks per batch: `config.batch_size` (at most the blocks there are), rounded up to
+    a power of two (so other scenes and batch sizes share the compiled program) and to a
+    multiple of the devices."""
+    b = 1 << (min(config.batch_size, num_blocks) - 1).bit_length()
+    return -(-b // devices) * devices
+
+
+def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | None = None,
+        config: ReduceConfig = ReduceConfig(), progress: Progress | None = None,
+        blocks: partition.Blocks | None = None,
+        allocation: Allocation = block_quotas) -> ReduceInfo:
+    """Reduce the source's Gaussians into the sink (see the module docstring).
+
+    Args:
+      source: a `MemorySource` or `PlyMapSource` (or anything with their interface).
+      sink: a `MemorySink` or `PlyAppendSink`; gets `count` rows in block order.
+      ratio, count: exactly one: the fraction in (0, 1), or the exact number, to keep.
+      config: settings.
+      progress: optional callback(blocks_done, blocks_total) after each batch.
+      blocks: a precomputed KD partition of the source's means (`kd_partition`), e.g.
+        shared by the levels of an LOD chain; built from `config.partition` if None.
+      allocation: the quotas per block (`plan.block_quotas` by default).
+
+    Returns:
+      `ReduceInfo`.
+
+    Raises:
+      ValueError: for a ratio or count the source cannot meet.
+    """
+    seconds = dict(partition=0.0, solve=0.0, assemble=0.0)
+    t0 = time.perf_counter()
+    n = source.count
+    depth = None if blocks is None else int(np.log2(blocks.index.shape[0]))
+    plan = make_plan(n, config, ratio=ratio, count=count, allocation=allocation, depth=depth)
+    if blocks is None:
+        blocks = kd_partition(source.means(), plan.depth, config.partition.axis)
+    if hasattr(source, "release_means"):
+        source.release_means()
+    blocks = pad_blocks(partition.Blocks(np.asarray(blocks.index), np.asarray(blocks.mask)),
+                        plan.block_size)
+    seconds["partition"] = time.perf_counter() - t0
+    stats = _solve_into(source, sink, blocks, plan, config, progress, seconds)
+    seconds["total"] = time.perf_counter() - t0
+    return reduce_info(plan, stats, config, seconds)
+
+
+def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan,
+                config: ReduceConfig, progress: Progress | None, seconds: dict) -> BlockStats:
+    place = _placement(config.shard)
+    num_blocks, m = plan.num_blocks, plan.components
+    b = batch_blocks(config, num_blocks, place.devices)
+    keys = np.asarray(_block_keys(config.seed, num_blocks))
+    settings = config.solve_settings
+    starts = range(0, num_blocks, b)
+
+    def launch(start: int):
+        """Gather a batch on the host and start its program (the last batch is padded with
+        block 0, whose results are dropped)."""
+        sel = np.arange(start, start + b) % num_blocks
+        sel[start + np.arange(b) >= num_blocks] = 0
+        rows = source.rows(blocks.index[sel])
+        args = place.put((rows, blocks.mask[sel], plan.quotas[sel].astype(np.int32),
+                          keys[sel]))
+        return reduce_rows_jit(*args, m=m, settings=settings)
+
+    sink.begin(plan.count)
+    parts = []
+    t = time.perf_counter()
+    pending = launch(0)
+    for k, start in enumerate(starts):
+        nxt = launch(start + b) if start + b < num_blocks else None  # overlaps the device
+        merged, stats = place.get(pending)
+        t1 = time.perf_counter()
+        seconds["solve"] += t1 - t
+        real = min(b, num_blocks - start)
+        keep = plan.quotas[start:start + real]
+        used = np.flatnonzero(np.arange(m)[None, :] < keep[:, None])
+        sink.append(jax.tree_util.tree_map(lambda leaf: leaf[used], merged))
+        parts.append(BlockStats(*(x[:real] for x in stats)))
+        t = time.perf_counter()
+        seconds["assemble"] += t - t1
+        if progress is not None:
+            progress(start + real, num_blocks)
+        pending = nxt
+    sink.finish()
+    return BlockStats(*(np.concatenate(xs) for xs in zip(*parts)))
+
+
+def reduce_info(plan: Plan, stats: BlockStats, config: ReduceConfig,
+                seconds: dict) -> ReduceInfo:
+    """The `ReduceInfo` of a finished reduction (stats per block, host arrays)."""
+    nonempty = plan.quotas > 0
+    iters = np.asarray(stats.iterations)[nonempty]
+    return ReduceInfo(
+        input_count=plan.input_count, output_count=plan.count, depth=plan.depth,
+        num_blocks=plan.num_blocks, block_size=plan.block_size,
+        iterations_mean=float(iters.mean()) if iters.size else 0.0,
+        iterations_max=int(iters.max()) if iters.size else 0,
+        objective=float(np.sum(np.asarray(stats.objective, np.float64))),
+        reseeded=int(np.sum(stats.reseeded)),
+        unconverged_blocks=int(np.sum(iters >= config.gmr.max_iters)),
+        seconds=seconds, filled=int(np.sum(stats.filled)))
+
+
+# --------------------------------------------------------------------------- adapters
+
+def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None,
+           config: ReduceConfig = ReduceConfig(), progress: Progress | None = None,
+           blocks: partition.Blocks | None = None,
+           allocation: Allocation = block_quotas) -> tuple[Scene, ReduceInfo]:
+    """Reduce a scene to `count` (or floor(ratio * n)) Gaussians with GHAP.
+
+    Blocks are solved `config.batch_size` at a time, so peak memory stays bounded for
+    millions of Gaussians; every batch runs one compiled program, reused across calls,
+    seeds and scenes of similar size. `ghap_jax.functional.reduce` is the same reduction
+    as one pure function (for use inside `jax.jit`); `reduce_file` streams files larger
+    than memory.
+
+    Args:
+      scene: the input scene.
+      ratio: fraction of Gaussians to keep, in (0, 1); or
+      count: exact number to keep, in [1, n].
+      config: settings.
+      progress: optional callback(blocks_done, blocks_total) called after each batch.
+      blocks, allocation: a precomputed partition and the quota rule (see `run`).
+
+    Returns:
+      (the reduced scene with exactly `count` Gaussians, each carrying mass, as host
+      NumPy arrays; `ReduceInfo`). The extras of each reduced Gaussian are copied from
+      its donor (the original nearest to it).
+
+    Raises:
+      ValueError: for a ratio or count that cannot be met.
+    """
+    sink = MemorySink()
+    info = run(MemorySource(scene), sink, ratio=ratio, count=count, config=config,
+               progress=progress, blocks=blocks, allocation=allocation)
+    return sink.scene, info
+
+
+def reduce_file(in_path: str | os.PathLike, out_path: str | os.PathLike, *,
+                ratio: float | None = None, count: int | None = None,
+                config: ReduceConfig = ReduceConfig(), on_invalid: str = "error",
+                progress: Progress | None = None, chunk_rows: int = CHUNK_ROWS,
+                stream: bool = True) -> FileReduceInfo:
+    """Reduce the scene in `in_path` to `count` (or floor(ratio * n)) Gaussians, into `out_path`.
+
+    With `stream`, a binary little-endian INRIA .ply written to a .ply is streamed: its rows
+    are memory-mapped and validated in one chunked pass, then read batch by batch, and the
+    output is appended to as batches finish. Other inputs (.splat, .spz, PlayCanvas
+    compressed or ASCII .ply), non-.ply outputs, and `stream=False` read the scene whole.
+    Either way the output file is the same, byte for byte, and is written atomically: a
+    temporary file beside it is renamed at the end and removed on any error or interrupt.
+
+    Args:
+      in_path: the scene file.
+      out_path: the output file (never the input); its extension picks the format.
+      ratio: fraction of the valid Gaussians to keep, in (0, 1); or
+      count: exact number to keep.
+      config: reduction settings, as for `reduce`.
+      on_invalid: "error" refuses a file with NaN/Inf or degenerate Gaussians; "drop"
+        removes them first (as `ghap_jax.io.load_scene`).
+      progress: optional callback(blocks_done, blocks_total), called after each batch.
+      chunk_rows: rows per chunk of the validation pass (changes no result).
+      stream: whether to stream when the formats allow it.
+
+    Returns:
+      `FileReduceInfo`.
+
+    Raises:
+      SceneFormatError: a missing, unreadable or invalid input.
+      ValueError: a ratio or count the scene cannot meet, or `out_path` is the input.
+    """
+    in_path, out_path = Path(in_path), Path(out_path)
+    check_on_invalid(on_invalid)
+    if not in_path.is_file():
+        raise fail(in_path, "no such file")
+    if out_path.exists() and out_path.resolve() == in_path.resolve():
+        raise ValueError(f"{out_path}: refusing to overwrite the input scene")
+    mapped = None
+    if stream and in_path.suffix.lower() == ".ply" and out_path.suffix.lower() == ".ply":
+        mapped = vertex_memmap(in_path)
+    t0 = time.perf_counter()
+    if mapped is None:
+        scene, dropped = load_scene(in_path, on_invalid=on_invalid)
+        t_read = time.perf_counter() - t0
+        reduced, info = reduce(scene, ratio=ratio, count=count, config=config,
+                               progress=progress)
+        t1 = time.perf_counter()
+        write_scene(reduced, out_path)
+        t_write = time.perf_counter() - t1
+    else:
+        source = PlyMapSource(in_path, mapped, on_invalid=on_invalid, chunk_rows=chunk_rows)
+        t_read, dropped = time.perf_counter() - t0, source.dropped
+        with ply_sink(out_path) as sink:
+            info = run(source, sink, ratio=ratio, count=count, config=config,
+                       progress=progress)
+        t_write = 0.0  # appended batch by batch, inside "assemble"
+    seconds = {**info.seconds, "read": t_read, "write": t_write,
+               "total": time.perf_counter() - t0}
+    return FileReduceInfo(info._replace(seconds=seconds), dropped, mapped is not None)
+
+
+def reduce_path(in_path: str | os.PathLike, out_path: str | os.PathLike, *,
+                ratio: float | None = None, count: int | None = None,
+                config: ReduceConfig = ReduceConfig(), stream: bool | None = None,
+                on_invalid: str = "error", progress: Progress | None = None) -> FileReduceInfo:
+    """File -> file, the command line's one entry point: `reduce_file`, streaming when
+    `stream` says so, or by default when `ghap_jax.stream.should_stream` judges the input
+    too large for memory (the result is the same either way)."""
+    if stream is None:
+        from ghap_jax.stream import should_stream
+
+        stream = should_stream(Path(in_path), Path(out_path))
+    return reduce_file(in_path, out_path, ratio=ratio, count=count, config=config,
+                       on_invalid=on_invalid, progress=progress, stream=stream)

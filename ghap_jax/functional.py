@@ -1,0 +1,209 @@
+"""GHAP as a pure, jittable function of a scene, and the per-batch program the driver runs.
+
+`reduce(scene, count, config=..., key=...)` partitions, solves every block and assembles
+the reduced scene with no host round trip: it runs under `jax.jit` (count and config
+static), `jax.vmap` over same-size scenes and `jax.transfer_guard("disallow")`, and returns
+exactly `count` Gaussians, each carrying mass. `reduce_rows` is the piece it shares with the
+host driver (`ghap_jax.driver`): b gathered blocks in, their merged Gaussians out, in one
+program. Both are built from gmr's `block_frame` / `start_state` / `iterate` / `finish`.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ghap_jax import appearance, gmr, partition
+from ghap_jax.plan import ReduceConfig, SolveSettings, make_plan
+from ghap_jax.scene import Scene, covariances
+
+
+class BlockStats(NamedTuple):
+    """Per-block statistics of a solve, (b,) arrays.
+
+    Attributes:
+      iterations: rounds run. objective: final CTD objective (input weight units).
+      reseeded: empty components re-seeded during the loop.
+      filled: components still empty after the loop, filled from the heaviest members.
+    """
+
+    iterations: jax.Array
+    objective: jax.Array
+    reseeded: jax.Array
+    filled: jax.Array
+
+
+def _unfinished(states: gmr.LoopState, config: gmr.GMRConfig) -> jax.Array:
+    return ~states.done & (states.iterations < config.max_iters)
+
+
+def resume_width(num_blocks: int) -> int:
+    """Blocks resumed together after the first pass (a power of two, static): the few
+    unconverged blocks of a batch run to the end in rounds of this many."""
+    return min(num_blocks, max(8, 1 << max(num_blocks // 16 - 1, 0).bit_length()))
+
+
+def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSettings,
+                 chunk: int | None = None) -> gmr.LoopState:
+    """Run b blocks' loops to the end: `first_pass_iters` rounds for all, then the
+    unconverged ones `resume_width(b)` at a time (vmapped loops run as long as their
+    slowest block, so the stragglers must not hold the others back). Resuming from a
+    saved state gives the same result as one uninterrupted run.
+
+    Args:
+      frames: `gmr.BlockFrame`s with a leading (b,) axis. keys: (b, 2) PRNG keys.
+      settings: static settings. chunk: blocks per vmapped step of the first pass
+        (`jax.lax.map`'s batch size; bounds memory), all at once if None.
+    """
+    config, cap = settings.gmr, settings.first_pass_iters
+    m = frames.used.shape[1]
+
+    def first_pass(args):
+        frame, key = args
+        state = gmr.start_state(frame, gmr.random_init(key, frame.valid, m), config)
+        return gmr.iterate(frame, state, config, max_iters=cap)
+
+    b = keys.shape[0]
+    states = jax.lax.map(first_pass, (frames, keys), batch_size=min(chunk or b, b))
+    width = resume_width(b)
+
+    def resume(st: gmr.LoopState) -> gmr.LoopState:
+        # The first `width` unfinished blocks (finished ones fill the rest; for them
+        # `iterate` is a no-op), run to the end and written back.
+        _, pick = jax.lax.top_k(_unfinished(st, config).astype(jnp.float32), width)
+        sub = jax.vmap(lambda f, s: gmr.iterate(f, s, config))(
+            jax.tree_util.tree_map(lambda x: x[pick], frames),
+            jax.tree_util.tree_map(lambda x: x[pick], st))
+        return jax.tree_util.tree_map(lambda x, y: x.at[pick].set(y), st, sub)
+
+    return jax.lax.while_loop(lambda st: jnp.any(_unfinished(st, config)), resume, states)
+
+
+def fill_empty(frame: gmr.BlockFrame, result: gmr.BlockResult,
+               config: gmr.GMRConfig) -> tuple[gmr.BlockResult, jax.Array]:
+    """Give every used component of a block mass: each one left empty takes one of the
+    heaviest members of other clusters (never a cluster's last heaviest one).
+
+    The loop's re-seeding moves an empty component onto the worst-served Gaussian, which
+    cannot help when every Gaussian is served at zero cost (exact duplicates: the
+    argmin's ties all go to one component). There are always enough spare members, since
+    a quota never exceeds the block's Gaussians. Clusters that change get their
+    barycentres recomputed; a block with no empty component is returned unchanged.
+
+    Returns:
+      (the block's result, () number of components filled).
+    """
+    m, s = frame.used.shape[0], frame.valid.shape[0]
+    member = frame.valid & jnp.any(frame.used)
+    old = result.assignment
+    mass = jax.ops.segment_sum(jnp.where(member, frame.w, 0.0), old, num_segments=m)
+    empty = frame.used & (mass <= 0)
+    # Each cluster keeps its heaviest member (the first one on ties).
+    rows = jnp.arange(s)
+    w = jnp.where(member, frame.w, -1.0)
+    heaviest = jax.ops.segment_max(w, old, num_segments=m)
+    keeper = jax.ops.segment_min(jnp.where(member & (w == heaviest[old]), rows, s), old,
+                                 num_segments=m)
+    spare = member & (rows != keeper[old]) & (frame.w > 0)
+    _, candidate = jax.lax.top_k(jnp.where(spare, frame.w, -1.0), m)
+    num_empty = jnp.sum(empty)
+    target = jnp.nonzero(empty, size=m, fill_value=0)[0]  # the empty slots in order
+    take = (jnp.arange(m) < num_empty) & spare[candidate]
+    assignment = old.at[jnp.where(take, candidate, s)].set(target, mode="drop")
+    changed = empty | (jax.ops.segment_sum(take.astype(jnp.int32), old[candidate],
+                                           num_segments=m) > 0)
+    new_mass, means, covs6 = gmr._barycentres(frame.x, frame.covs6, frame.w, assignment, m,
+                                              config.moment_matching)
+    filled = result._replace(
+        means=jnp.where(changed[:, None], means * frame.unit + frame.origin, result.means),
+        covs=jnp.where(changed[:, None, None],
+                       gmr.from_sym6(covs6) * (frame.unit * frame.unit), result.covs),
+        weights=jnp.where(frame.used, new_mass * frame.total, 0.0),
+        assignment=jnp.where(member, assignment, 0),
+        nearest=result.nearest.at[jnp.where(take, target, m)].set(candidate, mode="drop"))
+    return filled, jnp.sum(take).astype(jnp.int32)
+
+
+def reduce_rows(rows: Scene, mask: jax.Array, quotas: jax.Array, keys: jax.Array, m: int,
+                settings: SolveSettings, chunk: int | None = None) -> tuple[Scene, BlockStats]:
+    """Reduce b gathered blocks: weights, frames, loops, filling and appearance, in one go.
+
+    Args:
+      rows: the (b * s) Gaussians of the blocks in block-slot order (padding slots hold
+        any row; they are masked out).
+      mask: (b, s) bool, the real slots. quotas: (b,) int components per block.
+      keys: (b, 2) PRNG keys of the blocks' initialisations.
+      m: static component slots per block (>= max quota, <= s).
+      settings: static settings (`ReduceConfig.solve_settings`).
+      chunk: blocks per vmapped step of the first pass (None: all at once).
+
+    Returns:
+      (the b * m merged Gaussians, component j of block k at row k * m + j; slots past a
+      block's quota are junk to drop, `BlockStats`).
+    """
+    b, s = mask.shape
+    covs = covariances(rows).reshape(b, s, 3, 3)
+    weights = appearance.clustering_weights(rows, settings.weight, settings.min_weight)
+    frames = jax.vmap(functools.partial(gmr.block_frame, m=m, config=settings.gmr))(
+        rows.means.reshape(b, s, 3), covs, jnp.where(mask, weights.reshape(b, s), 0.0),
+        mask, quotas)
+    states = solve_frames(frames, keys, settings, chunk)
+
+    def finish(frame, state):
+        return fill_empty(frame, gmr.finish(frame, state, settings.gmr), settings.gmr)
+
+    result, filled = jax.vmap(finish)(frames, states)
+    reduced = appearance.assemble(rows, mask, result, colour=settings.colour,
+                                  opacity=settings.opacity, weight=settings.weight,
+                                  min_variance=settings.min_variance)
+    return reduced, BlockStats(result.iterations, result.objective, result.reseeded, filled)
+
+
+reduce_rows_jit = jax.jit(reduce_rows, static_argnames=("m", "settings", "chunk"))
+
+
+def pad_blocks(blocks: partition.Blocks, s: int) -> partition.Blocks:
+    """`Blocks` padded with masked slots to s columns (NumPy or jax arrays)."""
+    xp = np if isinstance(blocks.index, np.ndarray) else jnp
+    extra = ((0, 0), (0, s - blocks.index.shape[1]))
+    return partition.Blocks(xp.pad(blocks.index, extra), xp.pad(blocks.mask, extra))
+
+
+def reduce(scene: Scene, count: int, *, config: ReduceConfig = ReduceConfig(),
+           key: jax.Array) -> tuple[Scene, BlockStats]:
+    """Reduce a scene to exactly `count` Gaussians with GHAP, as one pure function.
+
+    Jit it with `count` and `config` static (`jax.jit(reduce, static_argnames=("count",
+    "config"))`, or call it inside your own jitted function); vmap it over a batch of
+    same-size scenes. With `key = jax.random.PRNGKey(s)` it gives `ghap_jax.reduce(scene,
+    count=count, config=ReduceConfig(seed=s))`'s scene to float rounding (`config.seed`,
+    `batch_size` beyond memory, and `shard` are not read here). Every output Gaussian
+    carries mass: a component the loop leaves empty is filled from the heaviest members.
+
+    Args:
+      scene: n Gaussians (jax or NumPy leaves; extras are carried from donors).
+      count: Gaussians to keep, 1 <= count <= n (static).
+      config: settings (static); `config.batch_size` bounds the blocks solved together.
+      key: PRNG key of the random initialisation (split into one key per block).
+
+    Returns:
+      (the reduced Scene of `count` Gaussians, `BlockStats` of the B blocks).
+
+    Raises:
+      ValueError: (at trace time) for a count the scene cannot meet.
+    """
+    n = int(scene.means.shape[0])
+    plan = make_plan(n, config, count=count)
+    blocks = partition.kd_blocks(jnp.asarray(scene.means), plan.depth, config.partition.axis)
+    blocks = pad_blocks(blocks, plan.block_size)
+    rows = jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf)[blocks.index.reshape(-1)],
+                                  scene)
+    keys = jax.random.split(key, plan.num_blocks)
+    merged, stats = reduce_rows(rows, blocks.mask, jnp.asarray(plan.quotas, jnp.int32), keys,
+                                plan.components, config.solve_settings, config.batch_size)
+    keep = plan.used_slots()
+    return jax.tree_util.tree_map(lambda leaf: leaf[keep], merged), stats

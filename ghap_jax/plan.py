@@ -1,0 +1,215 @@
+"""Planning a reduction, once and in one place: the settings, the target count, the quotas.
+
+`ReduceConfig` holds every setting of a reduction; `ReduceConfig.solve_settings` is the part
+the jitted solver and appearance program read (its static argument: a new seed, batch size
+or sharding choice does not recompile). `make_plan` validates the request and fixes every
+shape the solver sees: the KD depth, the padded block size, the components per block, and
+the quota of every block from a pluggable allocation (size-proportional by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Literal, NamedTuple
+
+import numpy as np
+
+from ghap_jax import gmr, partition
+
+
+@dataclasses.dataclass(frozen=True)
+class ReduceConfig:
+    """Settings of the whole reduction (hashable).
+
+    The defaults are chosen for a reduction that looks right before any fine-tuning:
+    moment-matched covariances (merged Gaussians cover their members instead of leaving
+    holes), the frobenius cost in units of each block's Gaussian size (so a scene's units
+    do not decide the clusters), opacity-weighted colour and mass-preserving opacity. See
+    benchmarks/RESULTS.md (bench_quality) for every rule against the others and against
+    pruning and splat-transform; `ReduceConfig.reference()` is the released recipe.
+
+    Attributes:
+      gmr: the per-block loop (cost, covariance update, tolerances).
+      partition: the KD-tree (depth or block size, split axis).
+      colour: "nearest" copies the SH of the original cheapest to each component (the
+        reference); "blend" takes the opacity-weighted mean SH of the cluster's members.
+      opacity: "nearest" copies the donor's opacity (the reference); "union" keeps the
+        cluster's opacity mass, 1 - prod(1 - alpha_i), capped at 0.99; "ink" keeps the
+        cluster's ink (opacity x mean projected area, see `weight`): sum(alpha_i A_i) / A,
+        A the merged Gaussian's area; "coverage" lets each member's transmittance act on
+        its share of the merged area, 1 - prod(1 - alpha_i)^(A_i / A) (union when the
+        members are stacked, ink when they lie side by side). Neither exceeds union.
+      weight: the clustering weight of each Gaussian, which weights the barycentres and
+        the blended colour: "opacity" (the paper) or "ink", opacity x mean projected area
+        A = pi/3 (s1 s2 + s1 s3 + s2 s3) of its 1-sigma ellipsoid.
+      seed: seed of the random initialisation (one key per block is split from it).
+      batch_size: blocks solved together (bounds peak memory; changes no result beyond
+        float rounding).
+      first_pass_iters: rounds every block gets before the few still unconverged are
+        resumed together (see `functional.solve_frames`). Changes no result.
+      min_variance: absolute eigenvalue floor when turning covariances back into scales
+        (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
+        1e-7 of the largest eigenvalue always applies.
+      min_weight: floor on clustering weights so fully transparent Gaussians still count.
+      shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
+        XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
+    """
+
+    gmr: gmr.GMRConfig = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0)
+    partition: partition.PartitionConfig = partition.PartitionConfig()
+    colour: Literal["nearest", "blend"] = "blend"
+    opacity: Literal["nearest", "union", "ink", "coverage"] = "union"
+    weight: Literal["opacity", "ink"] = "opacity"
+    seed: int = 0
+    batch_size: int = 256
+    first_pass_iters: int = 12
+    min_variance: float = 0.0
+    min_weight: float = 1e-6
+    shard: bool = True
+
+    def __post_init__(self) -> None:
+        if self.colour not in ("nearest", "blend"):
+            raise ValueError(f"colour must be 'nearest' or 'blend', got {self.colour!r}")
+        if self.opacity not in ("nearest", "union", "ink", "coverage"):
+            raise ValueError("opacity must be 'nearest', 'union', 'ink' or 'coverage', "
+                             f"got {self.opacity!r}")
+        if self.weight not in ("opacity", "ink"):
+            raise ValueError(f"weight must be 'opacity' or 'ink', got {self.weight!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        if self.first_pass_iters < 1:
+            raise ValueError(f"first_pass_iters must be positive, got {self.first_pass_iters}")
+
+    @classmethod
+    def reference(cls, **changes) -> "ReduceConfig":
+        """The released code's recipe: frobenius cost with its exact barycentre (mean of
+        covariances), depth 10, atol 1e-5, eigenvalue floor 1e-6, nearest-donor colour and
+        opacity."""
+        base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100),
+                   partition=partition.PartitionConfig(depth=10, axis="cycle"),
+                   colour="nearest", opacity="nearest", min_variance=1e-6)
+        return dataclasses.replace(base, **changes)
+
+    @property
+    def solve_settings(self) -> "SolveSettings":
+        """The fields the jitted solve-and-appearance program reads (its static part)."""
+        return SolveSettings(self.gmr, min(self.first_pass_iters, self.gmr.max_iters),
+                             self.min_weight, self.colour, self.opacity, self.weight,
+                             self.min_variance)
+
+
+class SolveSettings(NamedTuple):
+    """The static settings of `functional.reduce_rows`: only what it reads (hashable)."""
+
+    gmr: gmr.GMRConfig
+    first_pass_iters: int
+    min_weight: float
+    colour: str
+    opacity: str
+    weight: str
+    min_variance: float
+
+
+def target_count(n: int, ratio: float | None, count: int | None) -> int:
+    """The number of Gaussians to keep; raises ValueError for a request that can't be met."""
+    if (ratio is None) == (count is None):
+        raise ValueError("give exactly one of ratio and count")
+    if ratio is not None:
+        if not 0.0 < ratio < 1.0:
+            raise ValueError(f"ratio must be strictly between 0 and 1, got {ratio}")
+        count = int(np.floor(ratio * n))
+        if count < 1:
+            raise ValueError(f"ratio {ratio} of {n} Gaussians keeps none")
+    if isinstance(count, bool) or int(count) != count:
+        raise ValueError(f"count must be an integer, got {count}")
+    if not 1 <= count <= n:
+        raise ValueError(f"count must be between 1 and the scene's {n} Gaussians, got {count}")
+    return int(count)
+
+
+def block_quotas(n: int, depth: int, count: int) -> np.ndarray:
+    """(B,) components per block, proportional to block size and summing to `count`.
+
+    Block b gets floor(C_{b+1} * count / n) - floor(C_b * count / n) with C the cumulative
+    block sizes, so no block gets more than it holds. (The reference gives block b
+    floor(left / (B - b)) in order, which is about the same for equal blocks.)
+    """
+    cum = partition.leaf_bounds(n, depth).astype(object)  # exact big-integer products
+    cut = np.array([(c * count) // n for c in cum], dtype=np.int64)
+    return np.diff(cut)
+
+
+# An allocation maps (n, depth, count) to (B,) quotas that sum to count, each at most its
+# block's size (see `block_quotas`, the default).
+Allocation = Callable[[int, int, int], np.ndarray]
+
+# Padded shapes are rounded up to these multiples, so scenes of different sizes share the
+# compiled solver (and its persistent-cache entry). Padding rows and component slots are
+# masked out; they change no result.
+BLOCK_SIZE_BUCKET = 32
+COMPONENT_BUCKET = 8
+
+
+def _round_up(x: int, multiple: int) -> int:
+    return -(-x // multiple) * multiple
+
+
+class Plan(NamedTuple):
+    """Everything decided before solving (host values).
+
+    Attributes:
+      input_count: n, the Gaussians in. count: the Gaussians out.
+      depth: KD depth D (B = 2^D blocks).
+      block_size: s, padded slots per block (ceil(n / B) rounded up to BLOCK_SIZE_BUCKET).
+      components: m, component slots per block (max quota, rounded up to COMPONENT_BUCKET,
+        at most s).
+      quotas: (B,) int64 components of every block, summing to `count`.
+    """
+
+    input_count: int
+    count: int
+    depth: int
+    block_size: int
+    components: int
+    quotas: np.ndarray
+
+    @property
+    def num_blocks(self) -> int:
+        return int(self.quotas.shape[0])
+
+    def used_slots(self) -> np.ndarray:
+        """(count,) flat indices into the B * m component slots of the used components."""
+        return used_slots(self.quotas, self.components)
+
+
+def used_slots(quotas: np.ndarray, m: int) -> np.ndarray:
+    """Static flat indices (into len(quotas) * m component slots) of the used components."""
+    return np.flatnonzero(np.arange(m)[None, :] < np.asarray(quotas)[:, None])
+
+
+def make_plan(n: int, config: ReduceConfig, *, ratio: float | None = None,
+              count: int | None = None, allocation: Allocation = block_quotas,
+              depth: int | None = None) -> Plan:
+    """Validate a request for n Gaussians and fix the solver's shapes and quotas.
+
+    Args:
+      n: Gaussians in the scene.
+      config: settings (the partition's depth or block size).
+      ratio, count: exactly one: the fraction in (0, 1), or the exact number, to keep.
+      allocation: quotas per block (default `block_quotas`, proportional to block size).
+      depth: the depth of a precomputed partition (default: `config.partition`'s).
+
+    Raises:
+      ValueError: for a request that cannot be met, or quotas that do not add up.
+    """
+    count = target_count(n, ratio, count)
+    depth = config.partition.resolve_depth(n) if depth is None else depth
+    quotas = np.asarray(allocation(n, depth, count), np.int64)
+    sizes = np.diff(partition.leaf_bounds(n, depth))
+    if quotas.shape != sizes.shape or quotas.sum() != count or np.any(quotas < 0) \
+            or np.any(quotas > sizes):
+        raise ValueError(f"allocation gave quotas that do not add up to {count} within "
+                         f"the {sizes.size} blocks")
+    s = _round_up(partition.block_size_for(n, depth), BLOCK_SIZE_BUCKET)
+    m = min(_round_up(max(int(quotas.max()), 1), COMPONENT_BUCKET), s)
+    return Plan(n, count, depth, s, m, quotas)

@@ -1,0 +1,136 @@
+"""`functional.reduce`: pure and jittable, under jit, vmap and transfer_guard, equal to the
+host driver `ghap_jax.reduce`, and every output Gaussian carrying mass (issue 13's
+duplicated-Gaussians case)."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import SH3, load
+import ghap_jax as gj
+from ghap_jax import functional
+from ghap_jax.partition import PartitionConfig
+from ghap_jax.scene import Scene, take
+
+# 64 blocks of <= 47 Gaussians: small programs, shared with test_driver's shapes.
+CONFIG = gj.ReduceConfig(partition=PartitionConfig(block_size=64))
+COUNT = 300
+
+
+@pytest.fixture(scope="module")
+def small():
+    """3,000 Gaussians of the SH-3 scene (SH degree 3, normals as extras)."""
+    return take(load(SH3), np.arange(3_000))
+
+
+def _assert_scenes_close(a: Scene, b: Scene, atol=1e-5):
+    assert sorted(a.extras) == sorted(b.extras)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        assert np.shape(x) == np.shape(y)
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def jitted():
+    return jax.jit(chex.assert_max_traces(functional.reduce, n=1),
+                   static_argnames=("count", "config"))
+
+
+def test_jit_equals_host_driver_and_never_retraces(small, jitted):
+    for seed in (3, 4):  # a new key is a new argument, not a new trace
+        got, stats = jitted(small, COUNT, config=CONFIG, key=jax.random.PRNGKey(seed))
+        want, info = gj.reduce(small, count=COUNT,
+                               config=gj.ReduceConfig(seed=seed, partition=CONFIG.partition))
+        assert got.count == COUNT
+        _assert_scenes_close(got, want)
+        assert float(jnp.sum(stats.objective)) == pytest.approx(info.objective, rel=1e-5)
+        assert int(jnp.sum(stats.reseeded)) == info.reseeded
+    moved = small.replace(means=small.means + np.float32(0.01))
+    jitted(moved, COUNT, config=CONFIG, key=jax.random.PRNGKey(0))  # same shapes: no retrace
+
+
+def test_under_transfer_guard(small, jitted):
+    scene, key = jax.device_put((small, jax.random.PRNGKey(3)))
+    want, _ = jitted(scene, COUNT, config=CONFIG, key=key)
+    with jax.transfer_guard("disallow"):
+        got, stats = jitted(scene, COUNT, config=CONFIG, key=key)
+        got = jax.block_until_ready(got)
+    _assert_scenes_close(got, want, atol=0)
+
+
+def test_vmap_over_scenes_equals_each_host_reduction(small):
+    rng = np.random.default_rng(0)
+    other = small.replace(means=small.means + rng.normal(0, 1e-3, small.means.shape)
+                          .astype(np.float32))
+    batch = jax.tree_util.tree_map(lambda a, b: np.stack([a, b]), small, other)
+    keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
+    run = jax.jit(jax.vmap(lambda s, k: functional.reduce(s, COUNT, config=CONFIG, key=k)))
+    got, _ = run(batch, keys)
+    for i, (scene, seed) in enumerate([(small, 1), (other, 2)]):
+        want, _ = gj.reduce(scene, count=COUNT,
+                            config=gj.ReduceConfig(seed=seed, partition=CONFIG.partition))
+        _assert_scenes_close(jax.tree_util.tree_map(lambda x: x[i], got), want)
+
+
+def duplicated_scene(distinct=200, copies=50, seed=0) -> Scene:
+    """`distinct` random Gaussians, each repeated `copies` times (issue 13)."""
+    rng = np.random.default_rng(seed)
+    k = distinct
+    base = Scene(rng.normal(size=(k, 3)).astype(np.float32),
+                 rng.uniform(-4, -2, (k, 3)).astype(np.float32),
+                 rng.normal(size=(k, 4)).astype(np.float32),
+                 rng.uniform(-1.0, 2.0, k).astype(np.float32),
+                 rng.normal(size=(k, 3)).astype(np.float32), np.zeros((k, 0, 3), np.float32),
+                 {"id": np.arange(k, dtype=np.int32)})
+    return take(base, np.repeat(np.arange(k), copies))
+
+
+def _check_every_output_carries_mass(out: Scene, scene: Scene, count: int):
+    assert out.count == count
+    alpha = 1 / (1 + np.exp(-np.asarray(out.opacity_logits, np.float64)))
+    # Each output is a union of copies of one original, so at least that original's opacity
+    # (the smallest input opacity is sigmoid(-1) ~ 0.27; an empty cluster gave 1e-12).
+    donor = np.asarray(out.extras["id"])
+    floor = 1 / (1 + np.exp(-np.asarray(scene.opacity_logits, np.float64)))[donor * 50]
+    assert np.all(alpha >= floor * (1 - 1e-5)), alpha.min()
+    # Every output sits on its donor (merging identical copies moves nothing).
+    np.testing.assert_allclose(np.asarray(out.means), np.asarray(scene.means)[donor * 50],
+                               atol=1e-5)
+
+
+def test_duplicates_give_exact_count_of_massive_gaussians():
+    scene = duplicated_scene()
+    out, info = gj.reduce(scene, count=1_000)
+    _check_every_output_carries_mass(out, scene, 1_000)
+    assert info.filled > 500  # most of the output used to be empty clusters
+    got, stats = jax.jit(functional.reduce, static_argnames=("count", "config"))(
+        scene, 1_000, key=jax.random.PRNGKey(0))
+    _check_every_output_carries_mass(got, scene, 1_000)
+    assert int(jnp.sum(stats.filled)) == info.filled
+
+
+def test_fill_empty_by_hand():
+    """One block: 4 copies of A (weight 0.5 each) and 1 of B (0.2), 3 components, two of
+    them sitting on copies of A: all of A's copies tie onto one; the fill moves a copy of A
+    (the heaviest spare member) to the empty slot, and barycentres follow."""
+    x = np.array([[0, 0, 0]] * 4 + [[1, 0, 0]], np.float32)
+    w = np.array([0.5] * 4 + [0.2], np.float32)
+    covs = np.tile(np.eye(3, dtype=np.float32) * 0.01, (5, 1, 1))
+    valid = np.ones(5, bool)
+    config = gj.GMRConfig()
+    frame = gj.gmr.block_frame(x, covs, w, valid, jnp.int32(3), 3, config)
+    state = gj.gmr.start_state(frame, jnp.array([0, 1, 4]), config)
+    result = gj.gmr.finish(frame, gj.gmr.iterate(frame, state, config), config)
+    assert np.sum(np.asarray(result.weights) > 0) == 2  # one component left empty
+    filled, count = functional.fill_empty(frame, result, config)
+    assert int(count) == 1
+    np.testing.assert_allclose(np.sort(np.asarray(filled.weights)), [0.2, 0.5, 1.5],
+                               rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(filled.means)[:, 1:], 0, atol=1e-6)
+    assert sorted(np.bincount(np.asarray(filled.assignment), minlength=3)) == [1, 1, 3]
+    # The filled component's donor is the moved copy, whose cluster is that component.
+    slot = int(np.argmin(np.abs(np.asarray(filled.weights) - 0.5)))
+    donor = int(filled.nearest[slot])
+    assert donor < 4 and int(filled.assignment[donor]) == slot
