@@ -68,7 +68,10 @@ def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSetting
         return gmr.iterate(frame, state, config, max_iters=cap)
 
     b = keys.shape[0]
-    states = jax.lax.map(first_pass, (frames, keys), batch_size=min(chunk or b, b))
+    if chunk is None or chunk >= b:
+        states = jax.vmap(lambda f, k: first_pass((f, k)))(frames, keys)
+    else:
+        states = jax.lax.map(first_pass, (frames, keys), batch_size=chunk)
     width = resume_width(b)
 
     def resume(st: gmr.LoopState) -> gmr.LoopState:

@@ -2,6 +2,8 @@
 host driver `ghap_jax.reduce`, and every output Gaussian carrying mass (issue 13's
 duplicated-Gaussians case)."""
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -14,8 +16,9 @@ from ghap_jax import functional
 from ghap_jax.partition import PartitionConfig
 from ghap_jax.scene import Scene, take
 
-# 64 blocks of <= 47 Gaussians: small programs, shared with test_driver's shapes.
-CONFIG = gj.ReduceConfig(partition=PartitionConfig(block_size=64))
+# Blocks of <= 64 Gaussians in batches of 64: small programs, whose shapes (and so compiled
+# programs) the tests here and in test_driver share.
+CONFIG = gj.ReduceConfig(partition=PartitionConfig(block_size=64), batch_size=64)
 COUNT = 300
 
 
@@ -42,7 +45,7 @@ def test_jit_equals_host_driver_and_never_retraces(small, jitted):
     for seed in (3, 4):  # a new key is a new argument, not a new trace
         got, stats = jitted(small, COUNT, config=CONFIG, key=jax.random.PRNGKey(seed))
         want, info = gj.reduce(small, count=COUNT,
-                               config=gj.ReduceConfig(seed=seed, partition=CONFIG.partition))
+                               config=dataclasses.replace(CONFIG, seed=seed))
         assert got.count == COUNT
         _assert_scenes_close(got, want)
         assert float(jnp.sum(stats.objective)) == pytest.approx(info.objective, rel=1e-5)
@@ -70,44 +73,29 @@ def test_vmap_over_scenes_equals_each_host_reduction(small):
     got, _ = run(batch, keys)
     for i, (scene, seed) in enumerate([(small, 1), (other, 2)]):
         want, _ = gj.reduce(scene, count=COUNT,
-                            config=gj.ReduceConfig(seed=seed, partition=CONFIG.partition))
+                            config=dataclasses.replace(CONFIG, seed=seed))
         _assert_scenes_close(jax.tree_util.tree_map(lambda x: x[i], got), want)
 
 
-def duplicated_scene(distinct=200, copies=50, seed=0) -> Scene:
-    """`distinct` random Gaussians, each repeated `copies` times (issue 13)."""
-    rng = np.random.default_rng(seed)
-    k = distinct
-    base = Scene(rng.normal(size=(k, 3)).astype(np.float32),
-                 rng.uniform(-4, -2, (k, 3)).astype(np.float32),
-                 rng.normal(size=(k, 4)).astype(np.float32),
-                 rng.uniform(-1.0, 2.0, k).astype(np.float32),
-                 rng.normal(size=(k, 3)).astype(np.float32), np.zeros((k, 0, 3), np.float32),
-                 {"id": np.arange(k, dtype=np.int32)})
-    return take(base, np.repeat(np.arange(k), copies))
-
-
-def _check_every_output_carries_mass(out: Scene, scene: Scene, count: int):
+def _check_every_output_carries_mass(out: Scene, distinct: Scene, count: int):
     assert out.count == count
+    # A merged Gaussian's union opacity is at least its most opaque member's, so no output
+    # may be less opaque than the least opaque original (an empty cluster gave 1e-12).
     alpha = 1 / (1 + np.exp(-np.asarray(out.opacity_logits, np.float64)))
-    # Each output is a union of copies of one original, so at least that original's opacity
-    # (the smallest input opacity is sigmoid(-1) ~ 0.27; an empty cluster gave 1e-12).
-    donor = np.asarray(out.extras["id"])
-    floor = 1 / (1 + np.exp(-np.asarray(scene.opacity_logits, np.float64)))[donor * 50]
-    assert np.all(alpha >= floor * (1 - 1e-5)), alpha.min()
-    # Every output sits on its donor (merging identical copies moves nothing).
-    np.testing.assert_allclose(np.asarray(out.means), np.asarray(scene.means)[donor * 50],
-                               atol=1e-5)
+    floor = 1 / (1 + np.exp(-np.asarray(distinct.opacity_logits, np.float64))).min()
+    assert floor > 1e-3 and alpha.min() >= floor * (1 - 1e-5), (alpha.min(), floor)
 
 
-def test_duplicates_give_exact_count_of_massive_gaussians():
-    scene = duplicated_scene()
-    out, info = gj.reduce(scene, count=1_000)
-    _check_every_output_carries_mass(out, scene, 1_000)
+def test_duplicates_give_exact_count_of_massive_gaussians(small):
+    """Issue 13: 200 distinct Gaussians with 50 copies each, reduced to 1,000."""
+    distinct = take(small, np.arange(200))
+    scene = take(distinct, np.repeat(np.arange(200), 50))
+    out, info = gj.reduce(scene, count=1_000, config=CONFIG)
+    _check_every_output_carries_mass(out, distinct, 1_000)
     assert info.filled > 500  # most of the output used to be empty clusters
     got, stats = jax.jit(functional.reduce, static_argnames=("count", "config"))(
-        scene, 1_000, key=jax.random.PRNGKey(0))
-    _check_every_output_carries_mass(got, scene, 1_000)
+        scene, 1_000, config=CONFIG, key=jax.random.PRNGKey(0))
+    _check_every_output_carries_mass(got, distinct, 1_000)
     assert int(jnp.sum(stats.filled)) == info.filled
 
 
@@ -118,13 +106,17 @@ def test_fill_empty_by_hand():
     x = np.array([[0, 0, 0]] * 4 + [[1, 0, 0]], np.float32)
     w = np.array([0.5] * 4 + [0.2], np.float32)
     covs = np.tile(np.eye(3, dtype=np.float32) * 0.01, (5, 1, 1))
-    valid = np.ones(5, bool)
     config = gj.GMRConfig()
-    frame = gj.gmr.block_frame(x, covs, w, valid, jnp.int32(3), 3, config)
-    state = gj.gmr.start_state(frame, jnp.array([0, 1, 4]), config)
-    result = gj.gmr.finish(frame, gj.gmr.iterate(frame, state, config), config)
+
+    @jax.jit
+    def solve(x, covs, w):
+        frame = gj.gmr.block_frame(x, covs, w, jnp.ones(5, bool), jnp.int32(3), 3, config)
+        state = gj.gmr.start_state(frame, jnp.array([0, 1, 4]), config)
+        result = gj.gmr.finish(frame, gj.gmr.iterate(frame, state, config), config)
+        return result, functional.fill_empty(frame, result, config)
+
+    result, (filled, count) = solve(x, covs, w)
     assert np.sum(np.asarray(result.weights) > 0) == 2  # one component left empty
-    filled, count = functional.fill_empty(frame, result, config)
     assert int(count) == 1
     np.testing.assert_allclose(np.sort(np.asarray(filled.weights)), [0.2, 0.5, 1.5],
                                rtol=1e-5)

@@ -1,20 +1,20 @@
 """The reduction pipeline on real scenes: exact counts, determinism, appearance rules."""
 
-import importlib
+import types
 
-import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import ghap_jax
 from conftest import DONUT, SH3, load
-from ghap_jax import gmr
+from ghap_jax import gmr, plan
 from ghap_jax.partition import PartitionConfig
-from ghap_jax.scene import Scene, covariances, opacities
+from ghap_jax.scene import Scene
 
-# The package re-exports the function `reduce`, which shadows the module attribute.
-R = importlib.import_module("ghap_jax.reduce")
+# The names these tests use, wherever they live now.
+R = types.SimpleNamespace(reduce=ghap_jax.reduce, ReduceConfig=ghap_jax.ReduceConfig,
+                          block_quotas=plan.block_quotas)
 
 
 @pytest.mark.parametrize("path", [DONUT, SH3], ids=["donut", "sh3"])
@@ -56,40 +56,14 @@ def test_same_seed_same_output_other_seed_differs(donut):
     assert not np.array_equal(np.asarray(a.means), np.asarray(c.means))
 
 
-def test_second_call_does_not_recompile(donut):
-    R.reduce(donut, ratio=0.1)
-    jitted = (R._prepare, R._partition, R._start_batch, R._finish_batch, R._assemble)
-    sizes = [f._cache_size() for f in jitted]
-    moved = donut.replace(means=donut.means + 0.01)
-    R.reduce(moved, ratio=0.1)
-    assert sizes == [f._cache_size() for f in jitted]
-
-
 def test_info_reports_the_run(sh3):
     out, info = R.reduce(sh3, ratio=0.2, config=R.ReduceConfig(
         partition=PartitionConfig(block_size=64)))
     assert info.input_count == sh3.count and info.output_count == out.count
-    assert info.depth == 8 and info.num_blocks == 256 and info.block_size <= 64
+    assert info.depth == 8 and info.num_blocks == 256 and info.block_size == 64
     assert info.iterations_max <= 100 and 1 <= info.iterations_mean <= info.iterations_max
     assert info.objective > 0 and info.reseeded >= 0
     assert set(info.seconds) == {"partition", "solve", "assemble", "total"}
-
-
-def test_pipeline_matches_pure_reduce_mixture_under_jit(donut):
-    """`reduce` (host presort, batches) and the jit-able `reduce_mixture` agree."""
-    config = R.ReduceConfig(seed=5, batch_size=100)
-    count = 4562
-    out, info = R.reduce(donut, count=count, config=config)
-    covs = covariances(donut)
-    weights = jnp.maximum(opacities(donut), config.min_weight)
-    pure = jax.jit(chex.assert_max_traces(
-        lambda m, c, w: R.reduce_mixture(m, c, w, count, config), n=1))
-    result, _ = pure(jnp.asarray(donut.means), covs, weights)
-    quotas = R.block_quotas(donut.count, info.depth, count)
-    means, _, comp_w = R.flatten_components(result, quotas)
-    np.testing.assert_allclose(np.asarray(means), np.asarray(out.means), atol=1e-6)
-    assert float(jnp.sum(comp_w)) == pytest.approx(float(jnp.sum(weights)), rel=1e-4)
-    np.testing.assert_allclose(float(jnp.sum(result.objective)), info.objective, rtol=1e-5)
 
 
 def _two_clusters():

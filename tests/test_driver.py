@@ -1,0 +1,84 @@
+"""The host driver: few compiled programs, no recompilation for a new seed, batch size or a
+scene of similar size, a pluggable quota allocation and a reusable KD partition."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import SH3, load
+import ghap_jax as gj
+from ghap_jax import driver
+from ghap_jax.plan import block_quotas, make_plan
+from ghap_jax.profiling import CompileLog
+from ghap_jax.scene import take
+from test_functional import CONFIG
+
+
+@pytest.fixture(scope="module")
+def tagged():
+    """3,000 Gaussians of the SH-3 scene, each tagged with its row (an extra)."""
+    scene = take(load(SH3), np.arange(3_000))
+    return scene.replace(extras={**scene.extras, "row": np.arange(3_000, dtype=np.int32)})
+
+
+def test_few_programs_and_no_recompilation_for_seed_batch_size_or_similar_scene(tagged):
+    """Runs first in this module (caches are cleared between modules)."""
+    with CompileLog() as log:
+        gj.reduce(tagged, ratio=0.1, config=CONFIG)
+    # The partition, the per-block keys and the batch program; no eager operation.
+    assert log.counts["compile"] == 3, dict(log.counts)
+    with CompileLog() as log:
+        # 64 blocks: batch sizes 64 and 100 both make one batch of 64 blocks.
+        for config in (dataclasses.replace(CONFIG, seed=7),
+                       dataclasses.replace(CONFIG, batch_size=100, shard=False)):
+            gj.reduce(tagged, ratio=0.1, config=config)
+    assert log.counts["compile"] == 0, dict(log.counts)
+    # 2,900 Gaussians: the same padded block shape, so only the partition is new.
+    with CompileLog() as log:
+        gj.reduce(take(tagged, np.arange(2_900)), ratio=0.1, config=CONFIG)
+    assert log.counts["compile"] == 1, dict(log.counts)
+
+
+def test_allocation_decides_each_blocks_count_and_partition_is_reusable(tagged):
+    n, count = tagged.count, 300
+    plan = make_plan(n, CONFIG, count=count)
+
+    def front_loaded(n, depth, count):  # the first blocks as full as the sizes allow
+        sizes = np.diff(gj.partition.leaf_bounds(n, depth))
+        quotas = np.minimum(sizes, np.maximum(count - np.concatenate([[0], np.cumsum(sizes)
+                                                                       [:-1]]), 0))
+        return quotas
+
+    blocks = driver.kd_partition(np.asarray(tagged.means), plan.depth,
+                                 CONFIG.partition.axis)
+    out, info = gj.reduce(tagged, count=count, config=CONFIG, blocks=blocks,
+                          allocation=front_loaded)
+    quotas = front_loaded(n, plan.depth, count)
+    assert out.count == count and info.output_count == count
+    # Output rows come block by block; each one's donor is a member of its own block.
+    block_of_row = np.empty(n, int)
+    for k, (idx, ok) in enumerate(zip(blocks.index, blocks.mask)):
+        block_of_row[idx[ok]] = k
+    expected = np.repeat(np.arange(quotas.size), quotas)
+    np.testing.assert_array_equal(block_of_row[np.asarray(out.extras["row"])], expected)
+    # The precomputed partition with the default allocation equals a fresh one.
+    again, _ = gj.reduce(tagged, count=count, config=CONFIG, blocks=blocks)
+    fresh, _ = gj.reduce(tagged, count=count, config=CONFIG)
+    np.testing.assert_array_equal(again.extras["row"], fresh.extras["row"])
+    np.testing.assert_array_equal(again.means, fresh.means)
+    with pytest.raises(ValueError, match="allocation gave quotas"):
+        gj.reduce(tagged, count=count, config=CONFIG,
+                  allocation=lambda n, d, c: block_quotas(n, d, c) * 2)
+
+
+def test_reduce_path_streams_or_not_to_the_same_bytes(tmp_path, tagged):
+    src = tmp_path / "in.ply"
+    gj.write_ply(tagged, src)
+    outs = []
+    for stream in (True, False, None):
+        out = tmp_path / f"out_{stream}.ply"
+        info = driver.reduce_path(src, out, ratio=0.1, config=CONFIG, stream=stream)
+        assert info.streamed == bool(stream) and info.reduce.output_count == 300
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] == outs[2]
