@@ -187,10 +187,10 @@ def _block_keys(seed, num_blocks: int) -> jax.Array:
 
 
 def batch_blocks(config: ReduceConfig, num_blocks: int, devices: int = 1) -> int:
-    """Blocks per batch: `config.batch_size` (at most the blocks there are), rounded up to
-    a power of two (so other scenes and batch sizes share the compiled program) and to a
-    multiple of the devices."""
-    b = 1 << (min(config.batch_size, num_blocks) - 1).bit_length()
+    """Blocks per batch: `config.batch_size` rounded down to a power of two (so other
+    scenes and batch sizes share the compiled program; the bound on memory holds), at most
+    the 2^D blocks there are, rounded up to a multiple of the devices."""
+    b = min(1 << (config.batch_size.bit_length() - 1), num_blocks)
     return -(-b // devices) * devices
 
 
@@ -245,8 +245,8 @@ def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan
     def launch(start: int):
         """Gather a batch on the host and start its program (the last batch is padded with
         block 0, whose results are dropped)."""
-        sel = np.arange(start, start + b) % num_blocks
-        sel[start + np.arange(b) >= num_blocks] = 0
+        sel = np.arange(start, start + b)
+        sel[sel >= num_blocks] = 0
         rows = source.rows(blocks.index[sel])
         args = place.put((rows, blocks.mask[sel], plan.quotas[sel].astype(np.int32),
                           keys[sel]))

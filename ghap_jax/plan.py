@@ -43,8 +43,9 @@ class ReduceConfig:
         the blended colour: "opacity" (the paper) or "ink", opacity x mean projected area
         A = pi/3 (s1 s2 + s1 s3 + s2 s3) of its 1-sigma ellipsoid.
       seed: seed of the random initialisation (one key per block is split from it).
-      batch_size: blocks solved together (bounds peak memory; changes no result beyond
-        float rounding).
+      batch_size: at most this many blocks are solved together by the host driver
+        (rounded down to a power of two; bounds peak memory and changes no result beyond
+        float rounding); `functional.reduce` vmaps its first pass in chunks of this many.
       first_pass_iters: rounds every block gets before the few still unconverged are
         resumed together (see `functional.solve_frames`). Changes no result.
       min_variance: absolute eigenvalue floor when turning covariances back into scales

@@ -198,7 +198,7 @@ def test_progress_reports_every_block(tmp_path):
     info = driver.reduce_file(DONUT, tmp_path / "o.ply", ratio=0.1, config=SMALL_BATCHES,
                               progress=lambda done, total: seen.append((done, total)))
     total = info.reduce.num_blocks
-    assert seen[-1] == (total, total) and len(seen) == -(-total // 48)
+    assert seen[-1] == (total, total) and len(seen) == -(-total // 32)  # 48 -> 2^5
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
 
 
