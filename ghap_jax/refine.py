@@ -27,7 +27,14 @@ import numpy as np
 import optax
 
 from ghap_jax import metrics, splat
-from ghap_jax.cameras import Camera, CameraFormatError, CameraSet, load_cameras, resize
+from ghap_jax.cameras import (
+    Camera,
+    CameraFormatError,
+    CameraSet,
+    load_cameras,
+    orbit_cameras,
+    resize,
+)
 from ghap_jax.scene import Scene
 
 Array = Any
@@ -236,7 +243,84 @@ def load_image_views(path: str | Path, *, images: str | Path | None = None,
                  tuple(rig.names[i] for i in keep))
 
 
+def split_dataset(path: str | Path) -> tuple[Path, Path | None]:
+    """(training cameras file or folder, held-out cameras file or None) of an image dataset.
+
+    A NeRF folder (or its transforms_train.json) pairs with its transforms_test.json when
+    there is one; any other dataset has no separate held-out split.
+    """
+    path = Path(path)
+    if path.is_dir() and (path / "transforms_train.json").is_file():
+        test = path / "transforms_test.json"
+        return path / "transforms_train.json", (test if test.is_file() else None)
+    if path.is_file() and path.name == "transforms_train.json":
+        test = path.with_name("transforms_test.json")
+        return path, (test if test.is_file() else None)
+    return path, None
+
+
+HOLDOUT_EVERY = 8  # the LLFF convention: every 8th view is held out
+
+
+def image_views(dataset: str | Path, *, background: Sequence[float] = (0.0, 0.0, 0.0),
+                downscale: int = 1, limit: int | None = None,
+                heldout: int = 12) -> tuple[Views, Views]:
+    """(training Views, held-out Views) of a photograph dataset.
+
+    NeRF folders use their test split as the held-out views; other datasets hold out every
+    `HOLDOUT_EVERY`-th view and train on the rest.
+
+    Args:
+      dataset: anything `split_dataset` and `load_image_views` take.
+      background: RGB composited under transparent pixels.
+      downscale: integer area-average factor applied while loading.
+      limit: at most this many training views (None: all).
+      heldout: at most this many held-out views.
+
+    Raises:
+      CameraFormatError: unreadable cameras or images.
+      ValueError: too few views to hold some out.
+    """
+    train_src, test_src = split_dataset(dataset)
+    load = {"background": background, "downscale": downscale}
+    if test_src is not None:
+        return (load_image_views(train_src, limit=limit, **load),
+                load_image_views(test_src, limit=heldout, **load))
+    every = load_image_views(train_src, **load)
+    idx = list(range(len(every)))
+    held_idx = idx[::HOLDOUT_EVERY][:heldout]
+    train_idx = [i for i in idx if i not in held_idx][:limit]
+    if not train_idx:
+        raise ValueError(f"{dataset}: too few views to hold some out")
+
+    def pick(rows: list[int]) -> Views:
+        return Views(every.images[rows], tuple(every.cameras[i] for i in rows),
+                     every.alphas[rows], tuple(every.names[i] for i in rows))
+
+    return pick(train_idx), pick(held_idx)
+
+
 # --------------------------------------------------------------------------- teacher targets
+
+def teacher_split(teacher: Scene, *, views: int, heldout: int, size: int, seed: int = 0,
+                  background: Sequence[float] = (0.0, 0.0, 0.0)) -> tuple[Views, Views]:
+    """(training Views, held-out Views): renders of the teacher from two orbit rigs.
+
+    The held-out rig is seeded with `seed + 1`, so no held-out view is a training view.
+
+    Args:
+      teacher: the full scene.
+      views, heldout: number of training and held-out cameras.
+      size: square image side in pixels.
+      seed: seed of the training rig (`cameras.orbit_cameras`).
+      background: (3,) RGB.
+    """
+    rigs = [orbit_cameras(teacher, n, size, size, seed=seed + k)
+            for k, n in ((0, views), (1, heldout))]
+    return tuple(teacher_views(teacher, rig.cameras, background=background, names=rig.names)
+                 for rig in rigs)
+
+
 
 def teacher_views(teacher: Scene, cameras: Sequence[Camera], *,
                   background: Sequence[float] = (0.0, 0.0, 0.0),
@@ -326,6 +410,20 @@ def evaluate(scene: Scene, views: Views, *, background: Sequence[float] = (0.0, 
     """Render `scene` from the cameras of `views` and score it against their images."""
     images, _ = render_all(scene, views.cameras, background=background, config=config)
     return score_images(images, views, with_lpips=with_lpips)
+
+
+def score_report(scene: Scene, views: Views, *,
+                 background: Sequence[float] = (0.0, 0.0, 0.0)) -> dict[str, float | None]:
+    """`evaluate` (with LPIPS where it is installed) as a JSON-ready dict.
+
+    Returns:
+      {"psnr", "psnr_masked", "ssim", "lpips"} rounded to 4 decimals; None where a score is
+      not finite (no masked pixels) or was not computed.
+    """
+    scores = evaluate(scene, views, background=background,
+                      with_lpips=metrics.lpips_available())
+    return {k: (round(v, 4) if v is not None and math.isfinite(v) else None)
+            for k, v in scores._asdict().items()}
 
 
 # --------------------------------------------------------------------------- the step

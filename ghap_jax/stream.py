@@ -236,3 +236,30 @@ def _reduce_streamed(in_path: Path, mapped: MappedVertices, out_path: Path, rati
     info = reduce_info(n, count, depth, int(blocks.index.shape[1]), quotas,
                        stats, config, seconds)
     return FileReduceInfo(info, int(mapped.rows.shape[0]) - n, True)
+
+
+# Stream automatically (`should_stream`) when the input .ply is larger than this fraction
+# of the machine's memory: the in-memory path peaks at about 12x the file of an SH0 scene
+# (3M Gaussians: 168 MB file, 2.0 GB peak RSS; benchmarks/RESULTS.md).
+AUTO_STREAM_MEMORY_FRACTION = 1 / 16
+
+
+def physical_memory() -> int | None:
+    """The machine's physical memory in bytes, or None where the OS does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def should_stream(in_path: str | os.PathLike, out_path: str | os.PathLike) -> bool:
+    """Whether `reduce_file` should stream rather than read the scene into memory.
+
+    True for a .ply to a .ply whose input is larger than `AUTO_STREAM_MEMORY_FRACTION` of
+    physical memory (both paths give the same output file; streaming only bounds memory).
+    """
+    in_path, out_path = Path(in_path), Path(out_path)
+    memory = physical_memory()
+    plys = in_path.suffix.lower() == ".ply" and out_path.suffix.lower() == ".ply"
+    return (plys and memory is not None and in_path.is_file()
+            and in_path.stat().st_size > AUTO_STREAM_MEMORY_FRACTION * memory)

@@ -40,7 +40,7 @@ def test_human_output_says_streamed(tmp_path, capsys):
 def test_automatic_streaming_above_the_memory_fraction(tmp_path, capsys, monkeypatch):
     assert run("reduce", DONUT, tmp_path / "small.ply", "--ratio", 0.1, "--json") == 0
     assert json.loads(capsys.readouterr().out)["streamed"] is False  # 3 MB: in memory
-    monkeypatch.setattr(cli, "AUTO_STREAM_MEMORY_FRACTION", 0.0)
+    monkeypatch.setattr(stream, "AUTO_STREAM_MEMORY_FRACTION", 0.0)
     assert run("reduce", DONUT, tmp_path / "auto.ply", "--ratio", 0.1, "--json") == 0
     assert json.loads(capsys.readouterr().out)["streamed"] is True
     assert run("reduce", DONUT, tmp_path / "off.ply", "--ratio", 0.1, "--json",

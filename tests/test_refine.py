@@ -13,7 +13,7 @@ from PIL import Image
 from conftest import DATA
 from ghap_jax import cameras as cam_mod
 from ghap_jax import refine as R
-from ghap_jax.render_cli import write_png
+from ghap_jax.io.png import write_png
 from ghap_jax.scene import Scene, take
 
 LEGO = DATA / "nerf_synthetic_lego"

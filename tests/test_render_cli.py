@@ -1,4 +1,4 @@
-"""`ghap-jax render` (ghap_jax.render_cli.run_render) on a small real scene."""
+"""`ghap-jax render` (ghap_jax.cli.render) on a small real scene."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ import pytest
 
 from ghap_jax import cameras as C
 from ghap_jax import splat
-from ghap_jax.render_cli import add_render_arguments, run_render, write_png
+from ghap_jax.cli.render import add_arguments as add_render_arguments
+from ghap_jax.cli.render import run as run_render
+from ghap_jax.io.png import write_png
 
 try:
     from tests._scenes import SH3, load_ply_scene, subsample

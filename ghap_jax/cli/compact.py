@@ -1,0 +1,58 @@
+"""`ghap-jax compact IN OUT (--ratio R | --count K)`: reduce, then refine the result
+against renders of the input (or photographs, `--images`)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from ghap_jax.cli import _views, options
+from ghap_jax.cli._common import add_force, check_output, positive_int, read_scene
+from ghap_jax.cli.reduce import reduce_scene
+
+
+def add_parser(subparsers) -> None:
+    """Register `compact`."""
+    parser = subparsers.add_parser("compact", help="reduce, then refine against the input's "
+                                   "renders (or photographs)")
+    parser.add_argument("input")
+    parser.add_argument("output", help="output .ply (never the input; see --force)")
+    options.add_reduce_options(parser)
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument("--teacher-views", type=positive_int, default=_views.DEFAULT_VIEWS,
+                     help=f"data-free training views of the input (default "
+                          f"{_views.DEFAULT_VIEWS})")
+    src.add_argument("--images", metavar="DATASET", help="refine against photographs instead")
+    parser.add_argument("--steps", type=int, default=_views.COMPACT_STEPS,
+                        help=f"refinement steps (default {_views.COMPACT_STEPS}; 0: reduce "
+                             "only)")
+    _views.add_view_options(parser, training=True, seed=False)  # --seed is a reduce option
+    add_force(parser)
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Reduce, refine, write atomically, print the report."""
+    inp, out = Path(args.input), Path(args.output)
+    options.check_amount(args)
+    check_output(inp, out, args.force)
+    config = options.reduce_config(args)
+    refine_config = _views.refine_config(args, args.steps)
+    t0 = time.perf_counter()
+    scene = read_scene(args.input, args.on_invalid)
+    reduced, info = reduce_scene(args, scene, inp, config)
+    t_reduce = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    args.views = None if args.images else args.teacher_views
+    train, heldout = _views.targets(args, scene)
+    t_targets = time.perf_counter() - t1
+    refined, _, fields = _views.refine_stage(reduced, train, heldout, args, refine_config)
+    summary = (f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
+               f"reduction ({args.method}) {t_reduce:.1f} s, targets {t_targets:.1f} s, "
+               f"refinement {fields['refine_seconds']:.1f} s ({args.steps} steps on "
+               f"{len(train)} views)")
+    return _views.write_refined(args, refined, out, t0, summary,
+                                input_count=info.input_count, output_count=info.output_count,
+                                method=args.method, reduce_seconds=round(t_reduce, 3),
+                                targets_seconds=round(t_targets, 3), **fields)

@@ -1,0 +1,183 @@
+"""The reduction's options (`reduce`, `compact`): one table from flags to config fields.
+
+`OPTIONS` builds the argparse options (`add_reduce_options`), turns parsed arguments into
+a `ReduceConfig` or `BaselineConfig` (`reduce_config`), and says which options a method
+refuses (an option given for a method outside its `methods` would silently do nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from ghap_jax.cli._common import UsageError, add_on_invalid, positive_int
+
+GHAP = ("ghap",)
+BASELINES = ("random", "opacity", "opacity-volume", "significance")
+METHODS = GHAP + BASELINES
+
+
+class Option(NamedTuple):
+    """One reduction flag and the config field it sets.
+
+    Attributes:
+      flag: the command-line flag, e.g. "--tol".
+      field: dotted field of `ReduceConfig` ("gmr.rtol", "partition.depth", "seed") or,
+        for baseline-only options, of `BaselineConfig` ("views"); "" for --preset, which
+        picks the base config instead of setting a field.
+      help: argparse help.
+      type: argparse type (None: a string, usually with `choices`).
+      choices: allowed values, or None.
+      methods: the --method values it applies to; any other method refuses it.
+      group: options sharing a group name are mutually exclusive.
+      fields: maps the parsed value to {field: value} when one flag sets several fields
+        (default {field: value}).
+    """
+
+    flag: str
+    field: str
+    help: str
+    type: Callable[[str], Any] | None = None
+    choices: tuple[str, ...] | None = None
+    methods: tuple[str, ...] = GHAP
+    group: str | None = None
+    fields: Callable[[Any], dict[str, Any]] | None = None
+
+    @property
+    def dest(self) -> str:
+        return self.flag[2:].replace("-", "_")
+
+    def changes(self, value: Any) -> dict[str, Any]:
+        """The {dotted field: value} this option's parsed `value` sets."""
+        return self.fields(value) if self.fields else {self.field: value}
+
+
+def _appearance(value: str) -> dict[str, str]:
+    blend = value == "blend"
+    return {"colour": "blend" if blend else "nearest",
+            "opacity": "union" if blend else "nearest"}
+
+
+# Order matters where two options set one field: --opacity comes after --appearance.
+OPTIONS: tuple[Option, ...] = (
+    Option("--significance-views", "views", "orbit views scored by --method significance "
+           "(default 16, baselines.DEFAULT_VIEWS)", positive_int, methods=("significance",)),
+    Option("--significance-resolution", "resolution", "their square image size in pixels "
+           "(default 256, baselines.DEFAULT_RESOLUTION)", positive_int,
+           methods=("significance",)),
+    Option("--cost", "gmr.cost", "the cost between Gaussians (default frobenius)",
+           choices=("frobenius", "kl")),
+    Option("--depth", "partition.depth", "KD-tree depth (2^D blocks)", int, group="tree"),
+    Option("--block-size", "partition.block_size", "largest block wanted; the depth follows "
+           "(default 256)", positive_int, group="tree",
+           fields=lambda v: {"partition.block_size": v, "partition.depth": None}),
+    Option("--axis", "partition.axis", "KD split axis (default cycle)",
+           choices=("cycle", "widest")),
+    Option("--max-iters", "gmr.max_iters", "iteration cap per block (default 100)",
+           positive_int),
+    Option("--tol", "gmr.rtol", "relative objective change that stops a block (default 1e-4)",
+           float),
+    Option("--atol", "gmr.atol", "absolute tolerance", float),
+    Option("--seed", "seed", "GHAP initialisation, random baseline subset, significance orbit "
+           "rig", int, methods=METHODS),
+    Option("--appearance", "colour", "blend (default): opacity-weighted colour, opacity "
+           "1 - prod(1 - alpha); nearest: copy the donor's (the reference)",
+           choices=("nearest", "blend"), fields=_appearance),
+    Option("--opacity", "opacity", "merged opacity, overriding --appearance: union "
+           "1 - prod(1 - alpha) (default), ink (keeps the sum of opacity x projected area), "
+           "coverage (union weighted by each member's share of the area), nearest",
+           choices=("nearest", "union", "ink", "coverage")),
+    Option("--frobenius-unit", "gmr.frobenius_unit", "frobenius cost unit in block Gaussian "
+           "sizes (default 4; 0: the scene's own units, as the released code)", float),
+    Option("--weight", "weight", "clustering weight: opacity (default, the paper) or ink "
+           "(opacity x projected area; can help scenes whose background is a few large "
+           "translucent Gaussians, costs 1-3 dB on compact objects)",
+           choices=("opacity", "ink")),
+    Option("--covariance", "gmr.covariance_update", "merged covariance: moment (default; "
+           "covers the members), mean (the released code's), auto (the cost's exact "
+           "barycentre)", choices=("auto", "mean", "moment")),
+    Option("--preset", "", "default, or reference: the released code's recipe (depth 10, "
+           "atol 1e-5, mean covariance, nearest-donor appearance)",
+           choices=("default", "reference")),
+)
+
+
+def add_reduce_options(parser: argparse.ArgumentParser) -> None:
+    """Add --ratio/--count, --method, --on-invalid and every `OPTIONS` flag to `parser`."""
+    add_on_invalid(parser)
+    amount = parser.add_mutually_exclusive_group(required=True)
+    amount.add_argument("--ratio", type=float, help="fraction to keep, in (0, 1)")
+    amount.add_argument("--count", type=int, help="exact number of Gaussians to keep")
+    parser.add_argument("--method", default="ghap", choices=METHODS,
+                        help="ghap (default) merges Gaussians; the baselines keep a subset: "
+                             "random (seeded by --seed), the most opaque, the largest opacity "
+                             "x volume, or the highest LightGaussian global significance over "
+                             "orbit views (data-free)")
+    groups: dict[str, Any] = {}
+    for opt in OPTIONS:
+        target = parser
+        if opt.group is not None:
+            if opt.group not in groups:
+                groups[opt.group] = parser.add_mutually_exclusive_group()
+            target = groups[opt.group]
+        target.add_argument(opt.flag, type=opt.type, choices=opt.choices, default=None,
+                            help=opt.help)
+
+
+def check_amount(args: argparse.Namespace) -> None:
+    """Refuse a --ratio outside (0, 1) or a --count below 1."""
+    if args.ratio is not None and not 0.0 < args.ratio < 1.0:
+        raise UsageError(f"ratio must be strictly between 0 and 1, got {args.ratio}")
+    if args.count is not None and args.count < 1:
+        raise UsageError(f"count must be at least 1, got {args.count}")
+
+
+def _refuse_inapplicable(args: argparse.Namespace) -> None:
+    """Options given for a --method they do not apply to, one error per kind."""
+    given = [opt for opt in OPTIONS if getattr(args, opt.dest) is not None
+             and args.method not in opt.methods]
+    for methods in sorted({opt.methods for opt in given}, key=lambda m: m == GHAP):
+        flags = ", ".join(opt.flag for opt in given if opt.methods == methods)
+        names = " or ".join(methods)
+        but = "" if len(methods) == 1 and methods != GHAP else f", not {args.method}"
+        raise UsageError(f"{flags} only apply to --method {names}{but}")
+
+
+def _nested_replace(config: Any, changes: dict[str, Any]) -> Any:
+    """`dataclasses.replace` with dotted field names ("gmr.rtol") for nested configs."""
+    top: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for name, value in changes.items():
+        head, _, rest = name.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            top[head] = value
+    for head, sub in nested.items():
+        top[head] = _nested_replace(getattr(config, head), sub)
+    return dataclasses.replace(config, **top)
+
+
+def reduce_config(args: argparse.Namespace):
+    """The config of the parsed options: a `ReduceConfig` for --method ghap (the default),
+    a `BaselineConfig` for a baseline. Raises `UsageError` for an option the method does
+    not use, or a value the config refuses."""
+    from ghap_jax.baselines import BaselineConfig
+    from ghap_jax.reduce import ReduceConfig
+
+    _refuse_inapplicable(args)
+    if args.method == "ghap":
+        base = ReduceConfig.reference() if args.preset == "reference" else ReduceConfig()
+    else:
+        base = BaselineConfig(method=args.method.replace("-", "_"))
+    changes: dict[str, Any] = {}
+    for opt in OPTIONS:
+        value = getattr(args, opt.dest)
+        if value is not None and opt.field:
+            changes.update(opt.changes(value))
+    try:
+        return _nested_replace(base, changes)
+    except ValueError as err:
+        raise UsageError(str(err)) from None

@@ -1,0 +1,157 @@
+"""`ghap-jax reduce IN OUT (--ratio R | --count K)`: GHAP or a baseline, in memory or
+streamed from the file (`--stream`, automatic for a .ply larger than 1/16 of memory); both
+paths give the same output file, report and exit codes."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from ghap_jax.cli import options
+from ghap_jax.cli._common import (
+    EXIT_OK,
+    UsageError,
+    add_force,
+    add_json,
+    check_output,
+    print_json,
+    progress_bar,
+    read_scene,
+    refusals,
+    report_dropped,
+    write_scene,
+)
+
+
+def add_parser(subparsers) -> None:
+    """Register `reduce`."""
+    parser = subparsers.add_parser("reduce", help="reduce a scene to fewer Gaussians")
+    parser.add_argument("input")
+    parser.add_argument("output", help="output .ply (never the input; see --force)")
+    options.add_reduce_options(parser)
+    parser.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
+                        help="out of core: memory-map a binary .ply input and write the .ply "
+                             "output batch by batch (same result as in memory). Default: on "
+                             "when the input is larger than 1/16 of physical memory")
+    add_force(parser)
+    add_json(parser)
+    parser.set_defaults(run=run)
+
+
+def reduce_scene(args: argparse.Namespace, scene, inp: Path, config):
+    """Reduce `scene` by the parsed --ratio/--count with a progress bar: (scene, info).
+
+    `config` is a `ReduceConfig` (GHAP) or a `BaselineConfig`; a ratio, count or setting
+    the scene cannot meet is a `UsageError` naming `inp`.
+    """
+    from ghap_jax.baselines import BaselineConfig, prune
+    from ghap_jax.reduce import reduce, target_count
+
+    method, unit = (prune, "view") if isinstance(config, BaselineConfig) else (reduce, "block")
+    with refusals(inp), progress_bar(unit) as progress:
+        count = target_count(scene.count, args.ratio, args.count)
+        return method(scene, config=config, progress=progress, count=count)
+
+
+def _streaming(args: argparse.Namespace, inp: Path, out: Path, config) -> bool:
+    """--stream, --no-stream, or by default `stream.should_stream` (GHAP only)."""
+    from ghap_jax.baselines import BaselineConfig
+    from ghap_jax.stream import should_stream
+
+    if isinstance(config, BaselineConfig):
+        if args.stream:
+            raise UsageError(f"--stream applies to --method ghap only, not {args.method}")
+        return False
+    return args.stream if args.stream is not None else should_stream(inp, out)
+
+
+def _reduce_streamed(args: argparse.Namespace, inp: Path, out: Path, config):
+    """`ghap_jax.stream.reduce_file` with a progress bar: (info, streamed, read s, write s)."""
+    from ghap_jax.stream import reduce_file
+
+    with refusals(inp), progress_bar("block") as progress:
+        result = reduce_file(inp, out, ratio=args.ratio, count=args.count, config=config,
+                             on_invalid=args.on_invalid, progress=progress)
+    report_dropped(inp, result.dropped)
+    info = result.reduce
+    seconds = {k: v for k, v in info.seconds.items() if k not in ("read", "write")}
+    return (info._replace(seconds=seconds), result.streamed, info.seconds["read"],
+            info.seconds["write"])
+
+
+def run(args: argparse.Namespace) -> int:
+    """Reduce, write the output atomically, print the report."""
+    inp, out = Path(args.input), Path(args.output)
+    options.check_amount(args)
+    check_output(inp, out, args.force)
+    config = options.reduce_config(args)
+    t0 = time.perf_counter()
+    streamed = None
+    if _streaming(args, inp, out, config):
+        info, streamed, t_read, t_write = _reduce_streamed(args, inp, out, config)
+    else:
+        scene = read_scene(args.input, args.on_invalid)
+        t_read = time.perf_counter() - t0
+        reduced, info = reduce_scene(args, scene, inp, config)
+        t1 = time.perf_counter()
+        write_scene(reduced, out)
+        t_write = time.perf_counter() - t1
+    fields, words = method_report(info, config)
+    report = {
+        "input": str(inp), "output": str(out),
+        "input_count": info.input_count, "output_count": info.output_count,
+        "seconds": round(time.perf_counter() - t0, 4),
+        "reduce_seconds": {k: round(v, 4) for k, v in info.seconds.items()},
+        "read_seconds": round(t_read, 4), "write_seconds": round(t_write, 4),
+        "streamed": bool(streamed), **fields,
+    }
+    if streamed is not None and not streamed:
+        words += "; read into memory: streaming needs a binary .ply in and out"
+    elif streamed:
+        words += "; streamed from the file"
+    if args.json:
+        print_json(report)
+    else:
+        print(f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians "
+              f"in {report['seconds']:.2f} s ({words})")
+    return EXIT_OK
+
+
+_BASELINE_WORDS = {
+    "random": "random baseline: a uniform subset, seed {seed}",
+    "opacity": "opacity baseline: kept the most opaque",
+    "opacity_volume": "opacity-volume baseline: kept the largest opacity x volume",
+    "significance": "significance baseline: kept the highest LightGaussian global "
+                    "significance",
+}
+
+
+def method_report(info, config) -> tuple[dict, str]:
+    """(method-specific report fields, a few words on what was done) of a reduction."""
+    from ghap_jax.baselines import BaselineConfig
+
+    if isinstance(config, BaselineConfig):
+        fields: dict = {"method": info.method, "seed": config.seed}
+        words = _BASELINE_WORDS[info.method].format(seed=config.seed)
+        if info.views:
+            width, height = info.resolution
+            fields.update(significance_views=info.views,
+                          significance_resolution=[width, height])
+            words += f" over {info.views} orbit views at {width}x{height}"
+        return fields, words
+    fields = {
+        "method": "ghap",
+        "iterations_mean": round(info.iterations_mean, 3),
+        "iterations_max": info.iterations_max,
+        "objective": info.objective, "reseeded": info.reseeded,
+        "unconverged_blocks": info.unconverged_blocks,
+        "depth": info.depth, "blocks": info.num_blocks, "block_size": info.block_size,
+        "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
+        "frobenius_unit": config.gmr.frobenius_unit,
+        "colour": config.colour, "opacity": config.opacity, "weight": config.weight,
+    }
+    words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
+             f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
+    return fields, words
+
