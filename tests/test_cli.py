@@ -68,6 +68,11 @@ def _nan_ply(path):
     plyfile.PlyData([plyfile.PlyElement.describe(data, "vertex")]).write(str(path))
 
 
+def _small_ply(path, rows=200):
+    data = plyfile.PlyData.read(str(DONUT))["vertex"].data[:rows].copy()
+    plyfile.PlyData([plyfile.PlyElement.describe(data, "vertex")]).write(str(path))
+
+
 def _truncated_ply(path):
     raw = DONUT.read_bytes()
     path.write_bytes(raw[: len(raw) // 3])
@@ -85,6 +90,8 @@ def _truncated_ply(path):
     ("donut", ["--ratio", "0.1", "--count", "5"], 2, "not allowed with"),
     ("donut", ["--ratio", "0.1", "--cost", "l2"], 2, "invalid choice"),
     ("donut", ["--ratio", "0.00001"], 2, "keeps none"),
+    ("donut", ["--ratio", "0.1", "--depth", "30"], 2, "depth must be in [0, 24], got 30"),
+    ("donut", ["--ratio", "0.1", "--depth", "-1"], 2, "depth must be in [0, 24], got -1"),
 ])
 @pytest.mark.parametrize("stream", ["--no-stream", "--stream"])
 def test_bad_inputs_exit_codes_and_no_output(tmp_path, capsys, make_input, extra, code, message,
@@ -101,6 +108,60 @@ def test_bad_inputs_exit_codes_and_no_output(tmp_path, capsys, make_input, extra
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("stream", ["--no-stream", "--stream"])
+@pytest.mark.parametrize("output,message", [
+    ("folder.ply", "is a folder"),                   # a folder named like a scene file
+    ("plain/out.ply", "folder"),                     # "plain" is a regular file
+])
+def test_unusable_output_paths_are_usage_errors(tmp_path, capsys, output, message, stream):
+    (tmp_path / "folder.ply").mkdir()
+    (tmp_path / "plain").write_bytes(b"not a folder")
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert run("reduce", DONUT, tmp_path / output, "--count", 50, "--force", stream) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+    assert (tmp_path / "plain").read_bytes() == b"not a folder"
+
+
+@pytest.mark.parametrize("stream", ["--no-stream", "--stream"])
+def test_disk_full_is_a_data_error_and_leaves_nothing(tmp_path, capsys, stream):
+    """A file-size limit (RLIMIT_FSIZE; Python ignores SIGXFSZ) fails the write with
+    EFBIG the way a full disk fails it with ENOSPC, for root too."""
+    import resource
+
+    src, out = tmp_path / "in.ply", tmp_path / "out.ply"
+    _small_ply(src)
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (2_048, hard))  # the 50-Gaussian output: 12 KB
+    try:
+        code = run("reduce", src, out, "--count", 50, stream)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    err = capsys.readouterr().err.strip()
+    assert code == 1, err
+    assert f"{out}: cannot write: File too large" in err and len(err.splitlines()) == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["in.ply"]
+
+
+@pytest.mark.parametrize("stream", ["--no-stream", "--stream"])
+def test_permission_denied_is_a_data_error_and_leaves_nothing(tmp_path, capsys, monkeypatch,
+                                                              stream):
+    import errno
+    import os
+
+    def denied(src, dst):  # root ignores file modes, so refuse the final rename instead
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(dst))
+
+    src, out = tmp_path / "in.ply", tmp_path / "out.ply"
+    _small_ply(src)
+    monkeypatch.setattr(os, "replace", denied)
+    assert run("reduce", src, out, "--count", 50, stream) == 1
+    err = capsys.readouterr().err.strip()
+    assert f"{out}: Permission denied" in err and len(err.splitlines()) == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["in.ply"]
 
 
 def test_never_overwrites_input_or_existing_output(tmp_path, capsys):

@@ -35,12 +35,14 @@ def one_line(err: BaseException) -> str:
 
 
 @contextlib.contextmanager
-def refusals(path: str | os.PathLike) -> Iterator[None]:
-    """Turn the library's refusals while working on `path` into CLI errors naming it.
+def refusals(path: str | os.PathLike, output: str | os.PathLike | None = None
+             ) -> Iterator[None]:
+    """Turn the library's refusals while working on `path` into CLI errors naming a file.
 
     A `ValueError` that is not a format error (an impossible depth, ratio or count) becomes
-    a `UsageError`; an `OSError` without a file name (a full disk, a file-size limit)
-    becomes a `DataError` about `path`. Format errors and named OSErrors pass unchanged.
+    a `UsageError` about `path`; an `OSError` without a file name (a full disk, a file-size
+    limit: writes name no file) becomes a `DataError` about `output` (default `path`).
+    Format errors and OSErrors that name their file pass unchanged.
     """
     from ghap_jax.cameras import CameraFormatError
     from ghap_jax.io import SceneFormatError
@@ -54,7 +56,9 @@ def refusals(path: str | os.PathLike) -> Iterator[None]:
     except OSError as err:
         if err.filename:
             raise
-        raise DataError(f"{path}: {one_line(err)}") from None
+        if output is None:
+            raise DataError(f"{path}: {one_line(err)}") from None
+        raise DataError(f"{output}: cannot write: {one_line(err)}") from None
 
 
 def enable_compilation_cache() -> None:
@@ -131,7 +135,7 @@ def write_scene(scene, out: Path) -> None:
     """`ghap_jax.io.write_scene` (atomic), its I/O errors naming `out`."""
     from ghap_jax.io import write_scene as write
 
-    with refusals(out):
+    with refusals(out, output=out):
         write(scene, out)
 
 

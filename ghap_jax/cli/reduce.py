@@ -70,7 +70,7 @@ def _reduce_streamed(args: argparse.Namespace, inp: Path, out: Path, config):
     """`ghap_jax.stream.reduce_file` with a progress bar: (info, streamed, read s, write s)."""
     from ghap_jax.stream import reduce_file
 
-    with refusals(inp), progress_bar("block") as progress:
+    with refusals(inp, output=out), progress_bar("block") as progress:
         result = reduce_file(inp, out, ratio=args.ratio, count=args.count, config=config,
                              on_invalid=args.on_invalid, progress=progress)
     report_dropped(inp, result.dropped)

@@ -1,0 +1,87 @@
+"""The reduction's flag table (ghap_jax.cli.options): every flag sets the field it names."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from ghap_jax.baselines import BaselineConfig
+from ghap_jax.cli import build_parser, options
+from ghap_jax.cli._common import UsageError, positive_int
+from ghap_jax.reduce import ReduceConfig
+
+
+def _leaves(config, prefix: str = "") -> dict:
+    """{dotted field: value} of a (nested) dataclass config."""
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(_leaves(value, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = value
+    return out
+
+
+def _parse(*extra):
+    return build_parser().parse_args(["reduce", "in.ply", "out.ply", "--ratio", "0.5",
+                                      *map(str, extra)])
+
+
+def _other_value(opt: options.Option, current):
+    """A value for `opt` that differs from the default config's `current`."""
+    if opt.choices:
+        return next(c for c in opt.choices if c != current)
+    return {positive_int: 7, int: 5, float: 0.25}[opt.type]
+
+
+GHAP_FIELDS = [o for o in options.OPTIONS if o.field and o.methods != ("significance",)]
+
+
+@pytest.mark.parametrize("opt", GHAP_FIELDS, ids=lambda o: o.flag)
+def test_each_ghap_flag_sets_exactly_its_field(opt):
+    default = _leaves(ReduceConfig())
+    value = _other_value(opt, default[opt.field])
+    got = _leaves(options.reduce_config(_parse(opt.flag, value)))
+    assert got[opt.field] == value and got[opt.field] != default[opt.field]
+    changed = {k for k in default if got[k] != default[k]}
+    # --appearance sets colour and opacity; --block-size clears an explicit depth
+    allowed = {"--appearance": {"colour", "opacity"}}.get(opt.flag, {opt.field})
+    assert changed == allowed
+
+
+def test_appearance_and_opacity_by_hand():
+    nearest = options.reduce_config(_parse("--appearance", "nearest"))
+    assert (nearest.colour, nearest.opacity) == ("nearest", "nearest")
+    both = options.reduce_config(_parse("--appearance", "nearest", "--opacity", "ink"))
+    assert (both.colour, both.opacity) == ("nearest", "ink")  # --opacity overrides
+
+
+def test_block_size_overrides_the_reference_depth():
+    reference = options.reduce_config(_parse("--preset", "reference"))
+    assert reference == ReduceConfig.reference() and reference.partition.depth == 10
+    sized = options.reduce_config(_parse("--preset", "reference", "--block-size", 64))
+    assert (sized.partition.depth, sized.partition.block_size) == (None, 64)
+
+
+@pytest.mark.parametrize("flag,field,value", [("--significance-views", "views", 3),
+                                              ("--significance-resolution", "resolution", 40),
+                                              ("--seed", "seed", 11)])
+def test_baseline_flags_set_baseline_fields(flag, field, value):
+    config = options.reduce_config(_parse("--method", "significance", flag, value))
+    assert config == dataclasses.replace(BaselineConfig(method="significance"),
+                                         **{field: value})
+
+
+@pytest.mark.parametrize("opt", [o for o in options.OPTIONS if o.methods == options.GHAP],
+                         ids=lambda o: o.flag)
+def test_every_ghap_only_flag_is_refused_by_a_baseline(opt):
+    value = _other_value(opt, _leaves(ReduceConfig()).get(opt.field, "default"))
+    with pytest.raises(UsageError, match=f"{opt.flag} only apply to --method ghap, not random"):
+        options.reduce_config(_parse("--method", "random", opt.flag, value))
+
+
+def test_a_value_the_config_refuses_is_a_usage_error():
+    with pytest.raises(UsageError, match="tolerances must be non-negative"):
+        options.reduce_config(_parse("--tol", -1))
