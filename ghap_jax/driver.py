@@ -400,6 +400,6 @@ def reduce_path(in_path: str | os.PathLike, out_path: str | os.PathLike, *,
     if stream is None:
         from ghap_jax.stream import should_stream
 
-        stream = should_stream(Path(in_path), Path(out_path))
+        stream = should_stream(in_path, out_path)
     return reduce_file(in_path, out_path, ratio=ratio, count=count, config=config,
                        on_invalid=on_invalid, progress=progress, stream=stream)
