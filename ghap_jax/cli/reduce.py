@@ -141,7 +141,7 @@ def method_report(info, config) -> tuple[dict, str]:
         "method": "ghap",
         "iterations_mean": round(info.iterations_mean, 3),
         "iterations_max": info.iterations_max,
-        "objective": info.objective, "reseeded": info.reseeded,
+        "objective": info.objective, "reseeded": info.reseeded, "filled": info.filled,
         "unconverged_blocks": info.unconverged_blocks,
         "depth": info.depth, "blocks": info.num_blocks, "block_size": info.block_size,
         "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
