@@ -176,6 +176,22 @@ def pad_blocks(blocks: partition.Blocks, s: int) -> partition.Blocks:
     return partition.Blocks(xp.pad(blocks.index, extra), xp.pad(blocks.mask, extra))
 
 
+def axis_orders(means: jax.Array) -> jax.Array:
+    """(3, n) int32 per-axis stable argsorts of (n, 3) means, inside jit.
+
+    The same orders as the host's `partition.axis_orders` (ties by index, -0.0 as +0.0):
+    each coordinate becomes an order-preserving uint32 and is sorted together with its
+    index as a second key. Unique keys need no stable sort, which makes this about a fifth
+    faster than three `jnp.argsort(stable=True)` calls on XLA:CPU.
+    """
+    n = means.shape[0]
+    bits = jax.lax.bitcast_convert_type(jnp.where(means == 0, 0.0, means), jnp.uint32)
+    keys = jnp.where(bits >> 31 == 1, ~bits, bits | jnp.uint32(0x80000000))
+    index = jnp.arange(n, dtype=jnp.int32)
+    return jnp.stack([jax.lax.sort((keys[:, a], index), num_keys=2, is_stable=False)[1]
+                      for a in range(3)])
+
+
 def reduce(scene: Scene, count: int, *, config: ReduceConfig = ReduceConfig(),
            key: jax.Array) -> tuple[Scene, BlockStats]:
     """Reduce a scene to exactly `count` Gaussians with GHAP, as one pure function.
@@ -201,7 +217,8 @@ def reduce(scene: Scene, count: int, *, config: ReduceConfig = ReduceConfig(),
     """
     n = int(scene.means.shape[0])
     plan = make_plan(n, config, count=count)
-    blocks = partition.kd_blocks(jnp.asarray(scene.means), plan.depth, config.partition.axis)
+    means = jnp.asarray(scene.means)
+    blocks = partition.kd_blocks(means, plan.depth, config.partition.axis, axis_orders(means))
     blocks = pad_blocks(blocks, plan.block_size)
     rows = jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf)[blocks.index.reshape(-1)],
                                   scene)

@@ -126,3 +126,12 @@ def test_fill_empty_by_hand():
     slot = int(np.argmin(np.abs(np.asarray(filled.weights) - 0.5)))
     donor = int(filled.nearest[slot])
     assert donor < 4 and int(filled.assignment[donor]) == slot
+
+
+def test_axis_orders_in_jit_equal_the_host_presort():
+    rng = np.random.default_rng(0)
+    means = rng.normal(size=(500, 3)).astype(np.float32)
+    means[:50] = means[50:100]  # ties, broken by index
+    means[100:110, 0], means[110:120, 0] = -0.0, 0.0
+    got = jax.jit(functional.axis_orders)(means)
+    np.testing.assert_array_equal(np.asarray(got), gj.partition.axis_orders(means))
