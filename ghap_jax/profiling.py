@@ -24,8 +24,9 @@ class CompileLog:
 
     Attributes (after or during the block):
       seconds: stage ("trace", "lower", "compile", "cache_load") -> total seconds.
-      counts: stage -> number of events; counts["compile"] is the number of XLA programs
-        compiled (a persistent-cache hit is a "cache_load", not a "compile").
+      counts: stage -> number of events. JAX times a persistent-cache hit inside its
+        "compile" stage, so counts["compile"] is the number of programs compiled or loaded;
+        `compiled` and `compile_seconds` leave the loads out.
     """
 
     def __init__(self) -> None:
@@ -37,6 +38,16 @@ class CompileLog:
         if stage is not None:
             self.seconds[stage] += duration
             self.counts[stage] += 1
+
+    @property
+    def compiled(self) -> int:
+        """XLA programs compiled (not loaded from the persistent cache)."""
+        return self.counts["compile"] - self.counts["cache_load"]
+
+    @property
+    def compile_seconds(self) -> float:
+        """Seconds spent compiling, persistent-cache loads left out."""
+        return self.seconds["compile"] - self.seconds["cache_load"]
 
     def __enter__(self) -> "CompileLog":
         jax.monitoring.register_event_duration_secs_listener(self._listen)
