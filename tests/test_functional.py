@@ -86,17 +86,22 @@ def _check_every_output_carries_mass(out: Scene, distinct: Scene, count: int):
     assert floor > 1e-3 and alpha.min() >= floor * (1 - 1e-5), (alpha.min(), floor)
 
 
-def test_duplicates_give_exact_count_of_massive_gaussians(small):
-    """Issue 13: 200 distinct Gaussians with 50 copies each, reduced to 1,000."""
+def test_duplicates_give_exact_count_of_massive_gaussians(small, jitted):
+    """Issue 13: 200 distinct Gaussians with 50 copies each, reduced to 1,000 by
+    `gj.reduce`; and 60 with 50 copies each reduced to 300 by `functional.reduce` (the
+    shapes of the tests above, so nothing new is compiled)."""
     distinct = take(small, np.arange(200))
     scene = take(distinct, np.repeat(np.arange(200), 50))
     out, info = gj.reduce(scene, count=1_000, config=CONFIG)
     _check_every_output_carries_mass(out, distinct, 1_000)
     assert info.filled > 500  # most of the output used to be empty clusters
-    got, stats = jax.jit(functional.reduce, static_argnames=("count", "config"))(
-        scene, 1_000, config=CONFIG, key=jax.random.PRNGKey(0))
-    _check_every_output_carries_mass(got, distinct, 1_000)
-    assert int(jnp.sum(stats.filled)) == info.filled
+    distinct = take(small, np.arange(60))
+    scene = take(distinct, np.repeat(np.arange(60), 50))
+    got, stats = jitted(scene, COUNT, config=CONFIG, key=jax.random.PRNGKey(0))
+    _check_every_output_carries_mass(got, distinct, COUNT)
+    want, info = gj.reduce(scene, count=COUNT, config=CONFIG)
+    assert int(jnp.sum(stats.filled)) == info.filled > COUNT // 2
+    _assert_scenes_close(got, want)
 
 
 def test_fill_empty_by_hand():
