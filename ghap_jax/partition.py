@@ -271,3 +271,75 @@ def partition(means: jax.Array, config: PartitionConfig = PartitionConfig(),
               presorted: jax.Array | None = None) -> Blocks:
     """Partition (n, 3) means into balanced KD-tree blocks; jit with `config` static."""
     return kd_blocks(means, config.resolve_depth(means.shape[0]), config.axis, presorted)
+
+
+def _grouped(order: np.ndarray, node_of_point: np.ndarray) -> np.ndarray:
+    """`order` stably regrouped by node: each node's points, still in `order`'s order."""
+    keys = node_of_point[order]
+    # NumPy's stable sort is a radix sort for 16-bit keys (depth <= 16): O(n) per level.
+    if keys.max(initial=0) < 1 << 16:
+        keys = keys.astype(np.uint16)
+    return order[np.argsort(keys, kind="stable")]
+
+
+def kd_leaf_order_host(means: np.ndarray, depth: int, axis: str = "cycle",
+                       presorted: np.ndarray | None = None) -> np.ndarray:
+    """`kd_leaf_order` on the host with NumPy: the same (n,) permutation, no compilation.
+
+    Every level regroups the fixed per-axis orders by node with one stable sort of the
+    node numbers, so each node's points appear sorted along every axis (ties by index, as
+    in the jitted build), and its first `mid - start` points in the split axis's order go
+    left. Children of node k are 2k and 2k + 1, so the last level's node is the leaf.
+
+    Args:
+      means: (n, 3) host point positions (float32, as the jitted build sees them).
+      depth: tree depth.
+      axis: "cycle" or "widest".
+      presorted: optional (3, n) `axis_orders(means)`.
+    """
+    if axis not in ("cycle", "widest"):
+        raise ValueError(f"axis must be 'cycle' or 'widest', got {axis!r}")
+    means = np.asarray(means, np.float32)
+    n = means.shape[0]
+    orders = np.asarray(axis_orders(means) if presorted is None else presorted, np.int64)
+    bounds = leaf_bounds(n, depth)
+    node = np.zeros(n, np.int32)
+    positions = np.arange(n)
+    for level in range(depth):
+        starts, mids, ends = _level_bounds(bounds, depth, level)
+        node_of_pos = np.repeat(np.arange(starts.size, dtype=np.int32), ends - starts)
+        goes_right_at_pos = positions >= mids[node_of_pos]
+        if axis == "cycle":
+            right = np.empty(n, bool)
+            right[_grouped(orders[level % 3], node)] = goes_right_at_pos
+        else:
+            grouped = [_grouped(o, node) for o in orders]
+            # Empty nodes (n < 2^level) read a clamped row, as the jitted gather does.
+            first, last = np.minimum(starts, n - 1), np.clip(ends - 1, starts, n - 1)
+            spread = np.stack([means[g[last], a] - means[g[first], a]
+                               for a, g in enumerate(grouped)])
+            # Would each point go right if its node split on axis a; then its node's axis.
+            right_if = np.empty((3, n), bool)
+            for a, g in enumerate(grouped):
+                right_if[a, g] = goes_right_at_pos
+            right = right_if[np.argmax(spread, axis=0)[node], positions]
+        node = 2 * node + right
+    return _grouped(orders[0], node) if depth > 0 else orders[0]
+
+
+def kd_blocks_host(means: np.ndarray, depth: int, axis: str = "cycle",
+                   presorted: np.ndarray | None = None) -> Blocks:
+    """`kd_blocks` built on the host with NumPy: identical blocks, nothing to compile.
+
+    On a CPU backend this is the faster build (see notes/solver.md); the arrays of the
+    returned `Blocks` are NumPy (int32 index, bool mask), shapes as `kd_blocks`.
+    """
+    means = np.asarray(means, np.float32)
+    n = means.shape[0]
+    order = kd_leaf_order_host(means, depth, axis, presorted)
+    bounds = leaf_bounds(n, depth)
+    s = block_size_for(n, depth)
+    slot = np.arange(s)[None, :]
+    mask = slot < np.diff(bounds)[:, None]
+    index = np.where(mask, order[np.minimum(bounds[:-1, None] + slot, n - 1)], 0)
+    return Blocks(index=index.astype(np.int32), mask=mask)

@@ -521,18 +521,19 @@ def _partition(means, depth: int, axis: str, presorted) -> partition.Blocks:
 def kd_partition(means, config: ReduceConfig) -> tuple[partition.Blocks, int]:
     """(the KD `Blocks` of (n, 3) means, the depth), built as `reduce` builds them.
 
-    On CPU the per-axis sorts are done with NumPy (XLA's CPU sort is slow; the order is
-    the same for distinct keys). From STEPWISE_PARTITION_MIN points on, the levels are
-    split one jitted call at a time (`partition.kd_blocks_stepwise`: the same blocks, a
-    fifth of the peak memory); below it, by the single jitted `kd_blocks`.
+    On CPU the tree is built on the host with NumPy (`partition.kd_blocks_host`: the same
+    blocks, no compilation, faster than the jitted build's run alone; see notes/solver.md).
+    Elsewhere the per-axis sorts run on the device; from STEPWISE_PARTITION_MIN points on,
+    the levels are split one jitted call at a time (`partition.kd_blocks_stepwise`: the
+    same blocks, a fifth of the peak memory); below it, by the single jitted `kd_blocks`.
     """
     n = means.shape[0]
     depth = config.partition.resolve_depth(n)
-    presorted = (partition.axis_orders(np.asarray(means))
-                 if jax.default_backend() == "cpu" else None)
+    if jax.default_backend() == "cpu":
+        return partition.kd_blocks_host(np.asarray(means), depth, config.partition.axis), depth
     build = (partition.kd_blocks_stepwise if n >= STEPWISE_PARTITION_MIN
              else _partition)
-    blocks = build(means, depth, config.partition.axis, presorted)
+    blocks = build(means, depth, config.partition.axis, None)
     return jax.block_until_ready(blocks), depth
 
 

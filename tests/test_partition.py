@@ -114,6 +114,44 @@ def test_stepwise_equals_single_program(biker, axis, n, depth):
     one = jax.jit(P.kd_blocks, static_argnums=(1, 2))(jnp.asarray(means), depth, axis,
                                                       presorted)
     for pre in (presorted, None):
-        steps = P.kd_blocks_stepwise(means, depth, axis, pre)
-        np.testing.assert_array_equal(np.asarray(steps.index), np.asarray(one.index))
-        np.testing.assert_array_equal(np.asarray(steps.mask), np.asarray(one.mask))
+        for build in (P.kd_blocks_stepwise, P.kd_blocks_host):
+            steps = build(means, depth, axis, pre)
+            np.testing.assert_array_equal(np.asarray(steps.index), np.asarray(one.index))
+            np.testing.assert_array_equal(np.asarray(steps.mask), np.asarray(one.mask))
+
+
+def test_host_build_hand_case():
+    # 7 points, depth 2, cycle: the root splits 7 = 3 + 4 on x, then each half on y.
+    points = np.array([[6, 0, 0], [0, 5, 0], [5, 1, 0], [1, 4, 0], [4, 3, 0], [2, 2, 0],
+                       [3, 6, 0]], np.float32)
+    # x order: 1 3 5 6 4 2 0 -> left {1, 3, 5} (bounds 0, 1, 3, 5, 7 -> mid 3), right
+    # {6, 4, 2, 0}. Left splits 1 + 2 on y: {5} | {3, 1}; right 2 + 2: {0, 2} | {4, 6}.
+    # Within a leaf the points are listed in x order.
+    expected = [[5, 0], [1, 3], [2, 0], [6, 4]]
+    expected_mask = [[True, False], [True, True], [True, True], [True, True]]
+    blocks = P.kd_blocks_host(points, 2)
+    np.testing.assert_array_equal(blocks.index, expected)
+    np.testing.assert_array_equal(blocks.mask, expected_mask)
+    # "widest": the root's widest axis is y (spread 6 against x's 6: the first, x, wins a
+    # tie), so stretch y to make it win; then each half splits on its own widest axis.
+    tall = points * np.array([1, 2, 1], np.float32)
+    # y order: 0 2 5 4 3 1 6 -> left {0, 2, 5}: x spread 4, y 4 -> x: {5} | {2, 0};
+    # right {4, 3, 1, 6}: x spread 4, y 6 -> y: {4, 3} | {1, 6}.
+    blocks = P.kd_blocks_host(tall, 2, "widest")
+    np.testing.assert_array_equal(blocks.index, [[5, 0], [2, 0], [3, 4], [1, 6]])
+    jitted = jax.jit(P.kd_blocks, static_argnums=(1, 2))(jnp.asarray(tall), 2, "widest")
+    np.testing.assert_array_equal(np.asarray(jitted.index), blocks.index)
+
+
+# depth 11: more leaves than points (empty blocks).
+@pytest.mark.parametrize("axis,depth", [("cycle", 11), ("widest", 5)])
+def test_host_build_equals_jitted_with_ties_and_signed_zeros(axis, depth):
+    rng = np.random.default_rng(3)
+    points = np.round(rng.normal(size=(999, 3)), 1).astype(np.float32)
+    points[::7] = 0.0
+    points[::11] *= -0.0  # -0.0 ties +0.0 in both builds
+    host = P.kd_blocks_host(points, depth, axis)
+    jitted = jax.jit(P.kd_blocks, static_argnums=(1, 2))(jnp.asarray(points), depth, axis)
+    np.testing.assert_array_equal(np.asarray(jitted.index), host.index)
+    np.testing.assert_array_equal(np.asarray(jitted.mask), host.mask)
+    _check_blocks(host, 999, depth)
