@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 Cost = Literal["frobenius", "kl"]
+Init = Literal["random", "kmeans++", "farthest"]
 _BIG = 1e30  # cost of an unused component: finite, so sums stay finite
 
 
@@ -36,6 +37,16 @@ class GMRConfig:
       rtol: stop when |L_prev - L| <= max(atol, rtol * L_prev).
       atol: absolute tolerance on the block's objective with weights normalised to sum 1
         (the reference uses atol=1e-5, rtol=0; that depends on the scene's units).
+      init: how the starting components are picked among the block's Gaussians (see
+        `initial_index`): "random" (the reference: a uniform random subset), "kmeans++"
+        (D^2 sampling: each next one drawn with probability proportional to w_i times its
+        cost to the nearest one picked so far) or "farthest" (each next one the Gaussian
+        with the largest such w_i c_i; random only in the first pick).
+      stop_on_rise: also stop when the objective rises (L > L_prev), going back to the
+        components that gave L_prev. Only the cost's exact barycentre ("auto") makes the
+        loop a descent; under another update (moment matching with the frobenius cost, the
+        default in `ReduceConfig`) a block can rise and then cycle between two states until
+        the cap, ending far above its best objective. The reference does not stop on rise.
       frobenius_unit: 0 (the reference) evaluates the frobenius cost in the scene's units,
         where |mu - mu'|^2 (length^2) and |Sigma - Sigma'|_F^2 (length^4) weigh against each
         other differently in every scene; k > 0 evaluates it in units of k times the
@@ -50,6 +61,8 @@ class GMRConfig:
     rtol: float = 1e-4
     atol: float = 0.0
     frobenius_unit: float = 0.0
+    init: Init = "random"
+    stop_on_rise: bool = True
 
     def __post_init__(self) -> None:
         if self.cost not in ("frobenius", "kl"):
@@ -61,6 +74,8 @@ class GMRConfig:
             raise ValueError(f"max_iters must be at least 1, got {self.max_iters}")
         if self.rtol < 0 or self.atol < 0:
             raise ValueError("tolerances must be non-negative")
+        if self.init not in ("random", "kmeans++", "farthest"):
+            raise ValueError(f"init must be random, kmeans++ or farthest, got {self.init!r}")
         if not self.frobenius_unit >= 0:
             raise ValueError(f"frobenius_unit must be >= 0, got {self.frobenius_unit}")
 
@@ -259,7 +274,8 @@ class LoopState(NamedTuple):
 
     Attributes:
       means: (m, 3); covs6: (m, 6); previous: () last objective (inf before the first);
-      iterations: () int; reseeded: () int; history: (max_iters,); done: () bool.
+      iterations: () int; reseeded: () int; history: (max_iters,); done: () bool;
+      last_means: (m, 3), last_covs6: (m, 6) the components that gave `previous`.
     """
 
     means: jax.Array
@@ -269,6 +285,8 @@ class LoopState(NamedTuple):
     reseeded: jax.Array
     history: jax.Array
     done: jax.Array
+    last_means: jax.Array
+    last_covs6: jax.Array
 
 
 def block_frame(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
@@ -301,10 +319,57 @@ def block_frame(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: ja
 def start_state(frame: BlockFrame, init_index: jax.Array, config: GMRConfig) -> LoopState:
     """The loop's first state: components on the Gaussians `init_index` (m,)."""
     dtype = frame.x.dtype
-    return LoopState(means=frame.x[init_index], covs6=frame.covs6[init_index],
+    means, covs6 = frame.x[init_index], frame.covs6[init_index]
+    return LoopState(means=means, covs6=covs6,
                      previous=jnp.asarray(jnp.inf, dtype), iterations=jnp.int32(0),
                      reseeded=jnp.int32(0), history=jnp.full(config.max_iters, jnp.nan, dtype),
-                     done=~jnp.any(frame.used))
+                     done=~jnp.any(frame.used), last_means=means, last_covs6=covs6)
+
+
+def seeded_init(key: jax.Array, frame: BlockFrame, m: int, cost: Cost,
+                greedy: bool) -> jax.Array:
+    """(m,) distinct block-local indices picked one by one, each far from those before.
+
+    The first is a uniform random valid row. Every next one maximises
+    log(w_i d_i) + g_i over the rows not yet picked, with d_i the cost from Gaussian i to
+    the nearest one picked so far and g_i a Gumbel draw (`greedy` False: the Gumbel-max
+    form of D^2 sampling, P(i) proportional to w_i d_i) or 0 (`greedy` True: farthest
+    point). Rows with w_i d_i = 0 are picked only when no other row is left, in random
+    order, and padding rows only after every valid one.
+
+    Args:
+      key: PRNG key. frame: the block (`block_frame`). m: static count. cost: the cost.
+      greedy: farthest point instead of sampling.
+    """
+    s = frame.x.shape[0]
+    k_first, k_rest = jax.random.split(key)
+    noise = jax.random.uniform(k_first, (s,))
+    gumbel = jnp.zeros((m, s)) if greedy else jax.random.gumbel(k_rest, (m, s))
+    # Scores below any real log(w d) >= log(1e-37): valid rows by `noise`, then padding.
+    fallback = jnp.where(frame.valid, -1e3, -2e3) - noise
+
+    def cost_to(row):
+        c = cost_matrix(frame.x, frame.covs6, frame.x[row][None], frame.covs6[row][None], cost)
+        return jnp.maximum(c[:, 0], 0.0)  # KL's round-off can dip below 0
+
+    def pick(j, carry):
+        index, nearest, taken = carry
+        mass = nearest * frame.w
+        score = jnp.where(mass > 0, jnp.log(jnp.maximum(mass, 1e-37)) + gumbel[j], fallback)
+        row = jnp.argmax(jnp.where(taken, -jnp.inf, score))
+        return index.at[j].set(row), jnp.minimum(nearest, cost_to(row)), taken.at[row].set(True)
+
+    first = jnp.argmax(jnp.where(frame.valid, noise, -1.0))
+    carry = (jnp.zeros(m, jnp.int32).at[0].set(first), cost_to(first),
+             jnp.zeros(s, bool).at[first].set(True))
+    return jax.lax.fori_loop(1, m, pick, carry)[0]
+
+
+def initial_index(key: jax.Array, frame: BlockFrame, m: int, config: GMRConfig) -> jax.Array:
+    """(m,) block-local indices of the starting components under `config.init`."""
+    if config.init == "random":
+        return random_init(key, frame.valid, m)
+    return seeded_init(key, frame, m, config.cost, greedy=config.init == "farthest")
 
 
 def _costs(frame: BlockFrame, comp_means, comp_covs6, config: GMRConfig) -> jax.Array:
@@ -333,10 +398,21 @@ def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
         empty = frame.used & (mass <= 0)
         new_means, new_covs, moved = _reseed(new_means, new_covs, empty, served, frame.w,
                                              frame.x, frame.covs6)
-        done = jnp.isfinite(st.previous) & (jnp.abs(st.previous - objective) <= jnp.maximum(
+        started = jnp.isfinite(st.previous)
+        done = started & (jnp.abs(st.previous - objective) <= jnp.maximum(
             config.atol, config.rtol * st.previous))
+        history = st.history.at[st.iterations].set(objective)
+        if config.stop_on_rise:
+            # Back to the components that gave `previous`: the best state of a run that
+            # fell until now.
+            rose = started & (objective > st.previous)
+            new_means = jnp.where(rose, st.last_means, new_means)
+            new_covs = jnp.where(rose, st.last_covs6, new_covs)
+            objective = jnp.where(rose, st.previous, objective)
+            moved = jnp.where(rose, 0, moved)
+            done = done | rose
         return LoopState(new_means, new_covs, objective, st.iterations + 1,
-                         st.reseeded + moved, st.history.at[st.iterations].set(objective), done)
+                         st.reseeded + moved, history, done, st.means, st.covs6)
 
     def cond(st: LoopState) -> jax.Array:
         return (st.iterations < cap) & ~st.done
@@ -394,7 +470,7 @@ def reduce_blocks(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: 
 
     Args:
       means: (B, s, 3); covs: (B, s, 3, 3); weights, valid: (B, s); quotas: (B,) int;
-      keys: (B,) PRNG keys (or (B, 2) raw keys) for the random initialisation.
+      keys: (B,) PRNG keys (or (B, 2) raw keys) for the initialisation (`config.init`).
       m: static component capacity per block (>= max quota).
       config: loop settings. batch_size: blocks solved together.
 
@@ -403,8 +479,9 @@ def reduce_blocks(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: 
     """
     def one(args):
         mu, cov, w, ok, q, key = args
-        init = random_init(key, ok, m)
-        return reduce_block(mu, cov, w, ok, q, init, config)
+        frame = block_frame(mu, cov, w, ok, q, m, config)
+        state = start_state(frame, initial_index(key, frame, m, config), config)
+        return finish(frame, iterate(frame, state, config), config)
 
     return jax.lax.map(one, (means, covs, weights, valid, quotas, keys),
                        batch_size=min(batch_size, means.shape[0]))

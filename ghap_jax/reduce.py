@@ -89,7 +89,8 @@ class ReduceConfig:
         """The released code's recipe: frobenius cost with its exact barycentre (mean of
         covariances), depth 10, atol 1e-5, eigenvalue floor 1e-6, nearest-donor colour and
         opacity."""
-        base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100),
+        base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100,
+                                     init="random", stop_on_rise=False),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
                    colour="nearest", opacity="nearest", min_variance=1e-6)
         return dataclasses.replace(base, **changes)
@@ -240,7 +241,7 @@ def _start_batch(means, covs, weights, blocks: partition.Blocks, quotas, keys, m
     frames = _frames(means, covs, weights, blocks, quotas, m, config)
 
     def one(frame, key):
-        state = gmr.start_state(frame, gmr.random_init(key, frame.valid, m), config)
+        state = gmr.start_state(frame, gmr.initial_index(key, frame, m, config), config)
         return gmr.iterate(frame, state, config, max_iters=cap)
 
     return jax.vmap(one)(frames, keys)

@@ -30,13 +30,16 @@ def cost_matrix(means, covs, comp_means, comp_covs, cost: str) -> np.ndarray:
 
 def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,
                  init_index: np.ndarray, *, cost: str = "frobenius", moment: bool = False,
-                 max_iters: int = 100, rtol: float = 1e-4, atol: float = 0.0) -> dict:
+                 max_iters: int = 100, rtol: float = 1e-4, atol: float = 0.0,
+                 stop_on_rise: bool = False) -> dict:
     """Reduce one block (no padding) to len(init_index) components.
 
     Same stopping rule and empty-cluster rule as documented for ghap_jax: after each
     assignment the objective L is compared with the previous one; the update is applied,
     then the loop stops if |L_prev - L| <= max(atol, rtol * L_prev). An empty component
     is moved onto the Gaussian with the largest w_i * c_i (the first empty one per round).
+    With `stop_on_rise`, a round whose objective exceeds the previous one ends the loop
+    with the components of the previous round put back.
 
     Returns:
       dict with means (m, 3), covs (m, 3, 3), weights (m,), assignment (s,),
@@ -53,6 +56,7 @@ def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,
     prev = np.inf
     history = []
     iterations = reseeded = 0
+    before = (comp_means.copy(), comp_covs.copy())
     for _ in range(max_iters):
         c = cost_matrix(means, covs, comp_means, comp_covs, cost)
         assignment = np.argmin(c, axis=1)
@@ -60,6 +64,10 @@ def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,
         objective = float(np.sum(w * served))
         history.append(objective * total)
         iterations += 1
+        if stop_on_rise and np.isfinite(prev) and objective > prev:
+            comp_means, comp_covs = before
+            break
+        before = (comp_means.copy(), comp_covs.copy())
         empty = []
         for j in range(m):
             members = assignment == j

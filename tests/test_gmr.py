@@ -205,3 +205,88 @@ def test_config_validation():
         gmr.GMRConfig(max_iters=0)
     with pytest.raises(ValueError, match="frobenius_unit"):
         gmr.GMRConfig(frobenius_unit=-1.0)
+    with pytest.raises(ValueError, match="init"):
+        gmr.GMRConfig(init="kmeans")
+
+
+def _block_units(means, covs, w, k):
+    """The block's frame restated in NumPy: centred, unit = k x the weighted rms size."""
+    w64 = w / w.sum()
+    origin = w64 @ means
+    unit = k * np.sqrt(np.sum(w64 * np.trace(covs, axis1=1, axis2=2)) / 3.0)
+    return (means - origin) / unit, covs / unit**2
+
+
+def test_stop_on_rise_agrees_with_numpy_reference_loop():
+    # Block 70 under moment matching with the frobenius cost (not a descent) rises in
+    # round 8 of the cap-free run; the rule stops there and puts round 7's components back.
+    means, covs, w = real_block(70)
+    k = 4.0
+    x, c = _block_units(means, covs, w, k)
+    runs = {}
+    for rise in (False, True):
+        config = gmr.GMRConfig(cost="frobenius", covariance_update="moment", frobenius_unit=k,
+                               rtol=1e-4, max_iters=50, stop_on_rise=rise)
+        out, init = _solve(means, covs, w, 15, config, seed=3)
+        ref = reference.reduce_block(x, c, w, init, cost="frobenius", moment=True,
+                                     max_iters=50, rtol=1e-4, stop_on_rise=rise)
+        assert int(out.iterations) == ref["iterations"]
+        np.testing.assert_array_equal(np.asarray(out.assignment), ref["assignment"])
+        np.testing.assert_allclose(float(out.objective), ref["objective"], rtol=1e-4)
+        runs[rise] = ref
+    history = np.asarray(runs[False]["history"])
+    first_rise = int(np.argmax(np.diff(history) > 0)) + 1
+    assert runs[True]["iterations"] == first_rise + 1 < runs[False]["iterations"]
+    # The result is the best state of the run: the objective before the rise.
+    np.testing.assert_allclose(runs[True]["objective"], history[first_rise - 1], rtol=1e-9)
+
+
+def _line_block(positions, valid=None):
+    """A block of identical isotropic Gaussians on the x axis, equal weights."""
+    s = len(positions)
+    means = np.zeros((s, 3), np.float32)
+    means[:, 0] = positions
+    covs = np.broadcast_to(np.eye(3, dtype=np.float32) * 0.01, (s, 3, 3))
+    valid = np.ones(s, bool) if valid is None else np.asarray(valid)
+    return gmr.block_frame(jnp.asarray(means), jnp.asarray(covs), jnp.ones(s), jnp.asarray(valid),
+                           s, s, gmr.GMRConfig())
+
+
+def test_farthest_init_by_hand():
+    # Positions 0, 1, 2, 10, 30 and a padding row; the cost is the squared distance. From
+    # each possible first pick, the farthest-point order worked out by hand (ties go to
+    # the lower index); the padding row comes last.
+    frame = _line_block([0.0, 1.0, 2.0, 10.0, 30.0, 5.0], [True] * 5 + [False])
+    expected = {0: [0, 4, 3, 2, 1], 1: [1, 4, 3, 0, 2], 2: [2, 4, 3, 0, 1],
+                3: [3, 4, 0, 2, 1], 4: [4, 0, 3, 2, 1]}
+    keys = jax.random.split(jax.random.PRNGKey(0), 40)
+    picks = np.asarray(jax.jit(jax.vmap(
+        lambda key: gmr.seeded_init(key, frame, 6, "frobenius", greedy=True)))(keys))
+    assert set(picks[:, 0]) == set(expected)  # every first pick occurs in 40 draws
+    for row in picks:
+        assert list(row) == expected[row[0]] + [5]
+
+
+def test_kmeanspp_init_samples_by_weighted_cost():
+    # Positions 0, 1, 3: after a first pick of 0 the second is 1 with probability
+    # 1 / (1 + 9) and 2 with 9 / 10 (D^2 sampling); after 2 it is 0 with 9 / 13.
+    frame = _line_block([0.0, 1.0, 3.0])
+    keys = jax.random.split(jax.random.PRNGKey(1), 6000)
+    picks = np.asarray(jax.jit(jax.vmap(
+        lambda key: gmr.seeded_init(key, frame, 3, "frobenius", greedy=False)))(keys))
+    assert np.all(np.sort(picks, axis=1) == [0, 1, 2])  # distinct
+    for first, second, p in [(0, 2, 0.9), (2, 0, 9 / 13)]:
+        rows = picks[picks[:, 0] == first]
+        share = np.mean(rows[:, 1] == second)
+        assert abs(share - p) < 4 * np.sqrt(p * (1 - p) / len(rows)), (first, share)
+
+
+def test_initial_index_dispatches_on_config():
+    frame = _line_block([0.0, 1.0, 2.0, 10.0, 30.0])
+    key = jax.random.PRNGKey(2)
+    pick = jax.jit(gmr.initial_index, static_argnums=(2, 3))
+    np.testing.assert_array_equal(pick(key, frame, 5, gmr.GMRConfig(init="random")),
+                                  gmr.random_init(key, frame.valid, 5))
+    farthest = jax.jit(gmr.seeded_init, static_argnums=(2, 3, 4))(key, frame, 5, "frobenius",
+                                                                  True)
+    np.testing.assert_array_equal(pick(key, frame, 5, gmr.GMRConfig(init="farthest")), farthest)
