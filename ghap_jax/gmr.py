@@ -42,11 +42,20 @@ class GMRConfig:
         (D^2 sampling: each next one drawn with probability proportional to w_i times its
         cost to the nearest one picked so far) or "farthest" (each next one the Gaussian
         with the largest such w_i c_i; random only in the first pick).
+      stop_on_cycle: also stop when the objective returns to the one two rounds before
+        (|L_prev2 - L| <= max(atol, rtol * L_prev2)). Only the cost's exact barycentre
+        ("auto") makes the loop a descent; under moment matching with the frobenius cost
+        (`ReduceConfig`'s default) a block can fall into a two-state cycle (an empty
+        component re-seeded every round) that only the cap ends. The reference has no
+        such rule.
       stop_on_rise: also stop when the objective rises (L > L_prev), going back to the
-        components that gave L_prev. Only the cost's exact barycentre ("auto") makes the
-        loop a descent; under another update (moment matching with the frobenius cost, the
-        default in `ReduceConfig`) a block can rise and then cycle between two states until
-        the cap, ending far above its best objective. The reference does not stop on rise.
+        components that gave L_prev. Off by default: under moment matching the frobenius
+        objective often rises in round 2 while the clusters still improve, and going back
+        to the initial subset lost 0.24 dB on the biker (notes/solver.md).
+      cost_form: how the (s, m) cost table of the assignment is evaluated: "features"
+        (a_i + b_j + f_i . g_j, see `gaussian_features`, a 9-term product) or "direct"
+        (the textbook terms, `cost_matrix`). The same assignment up to float32 round-off
+        between near-equal components; served costs are always evaluated directly.
       frobenius_unit: 0 (the reference) evaluates the frobenius cost in the scene's units,
         where |mu - mu'|^2 (length^2) and |Sigma - Sigma'|_F^2 (length^4) weigh against each
         other differently in every scene; k > 0 evaluates it in units of k times the
@@ -62,7 +71,9 @@ class GMRConfig:
     atol: float = 0.0
     frobenius_unit: float = 0.0
     init: Init = "random"
-    stop_on_rise: bool = True
+    stop_on_rise: bool = False
+    stop_on_cycle: bool = True
+    cost_form: Literal["features", "direct"] = "features"
 
     def __post_init__(self) -> None:
         if self.cost not in ("frobenius", "kl"):
@@ -74,6 +85,8 @@ class GMRConfig:
             raise ValueError(f"max_iters must be at least 1, got {self.max_iters}")
         if self.rtol < 0 or self.atol < 0:
             raise ValueError("tolerances must be non-negative")
+        if self.cost_form not in ("features", "direct"):
+            raise ValueError(f"cost_form must be features or direct, got {self.cost_form!r}")
         if self.init not in ("random", "kmeans++", "farthest"):
             raise ValueError(f"init must be random, kmeans++ or farthest, got {self.init!r}")
         if not self.frobenius_unit >= 0:
@@ -168,14 +181,32 @@ def sym6_inverse(v: jax.Array) -> jax.Array:
                       m10 * m11 + m20 * m21, m20 * m22, m21 * m22], -1)
 
 
-def _pairwise(a: jax.Array, b: jax.Array) -> list[jax.Array]:
-    """Per-feature (s, m) differences a_i - b_j of (s, k) and (m, k) arrays."""
-    return [a[:, k][:, None] - b[:, k][None, :] for k in range(a.shape[1])]
+def pair_cost(means: jax.Array, covs6: jax.Array, comp_means: jax.Array,
+              comp_covs6: jax.Array, cost: Cost) -> jax.Array:
+    """(...) cost c(phi, phi~) of broadcastable pairs: (..., 3) means, (..., 6) covariances.
+
+    The textbook form, term by term; `cost_matrix` is its (s, m) table.
+    """
+    diff = [means[..., k] - comp_means[..., k] for k in range(3)]
+    if cost == "frobenius":
+        total = sum(d * d for d in diff)
+        for k in range(6):
+            d = covs6[..., k] - comp_covs6[..., k]
+            total = total + _OFF_DIAGONAL[k] * d * d
+        return total
+    if cost == "kl":
+        prec = sym6_inverse(comp_covs6)
+        total = 0.0
+        for k, (i, j) in enumerate(_PAIRS):
+            # tr(P Sigma_i) + (mu_i - mu~)^T P (mu_i - mu~), one matrix entry at a time.
+            total = total + _OFF_DIAGONAL[k] * prec[..., k] * (covs6[..., k] + diff[i] * diff[j])
+        return 0.5 * (total - 3.0 + sym6_logdet(comp_covs6) - sym6_logdet(covs6))
+    raise ValueError(f"unknown cost {cost!r}")
 
 
 def cost_matrix(means: jax.Array, covs6: jax.Array, comp_means: jax.Array,
                 comp_covs6: jax.Array, cost: Cost) -> jax.Array:
-    """(s, m) cost c(phi_i, phi~_j) between s Gaussians and m components.
+    """(s, m) cost c(phi_i, phi~_j) between s Gaussians and m components (direct form).
 
     Args:
       means: (s, 3); covs6: (s, 6) covariances as `to_sym6`; comp_means: (m, 3);
@@ -185,22 +216,76 @@ def cost_matrix(means: jax.Array, covs6: jax.Array, comp_means: jax.Array,
     """
     chex.assert_rank([means, covs6, comp_means, comp_covs6], 2)
     chex.assert_axis_dimension_gt(covs6, 1, 5)
-    diff = _pairwise(means, comp_means)
+    return pair_cost(means[:, None], covs6[:, None], comp_means[None], comp_covs6[None], cost)
+
+
+class Features(NamedTuple):
+    """One side of the cost as a product: c_ij = a_i + b_j + sum_k f_ik g_jk.
+
+    Attributes:
+      vectors: (n, 9) f (Gaussians) or g (components).
+      offsets: (n,) a (Gaussians) or b (components).
+    """
+
+    vectors: jax.Array
+    offsets: jax.Array
+
+
+def _sym6_matvec(p: jax.Array, v: jax.Array) -> jax.Array:
+    """(..., 3) P v for (..., 6) symmetric P and (..., 3) v."""
+    xx, yy, zz, xy, xz, yz = (p[..., k] for k in range(6))
+    x, y, z = (v[..., k] for k in range(3))
+    return jnp.stack([xx * x + xy * y + xz * z, xy * x + yy * y + yz * z,
+                      xz * x + yz * y + zz * z], -1)
+
+
+def gaussian_features(means: jax.Array, covs6: jax.Array, cost: Cost) -> Features:
+    """The Gaussians' side of the cost's product form (constant over the loop).
+
+    frobenius: f = [mu, sqrt(mult) Sigma6], a = |f|^2 (mult: 1 on the diagonal entries,
+    2 off it, so f . f' sums the full 3x3 matrices). kl: f = [Sigma6 + (mu mu^T)6, mu],
+    a = -(log det Sigma + 3) / 2.
+    """
     if cost == "frobenius":
-        total = sum(d * d for d in diff)
-        for k, d in enumerate(_pairwise(covs6, comp_covs6)):
-            total = total + _OFF_DIAGONAL[k] * d * d
-        return total
+        f = jnp.concatenate([means, covs6 * jnp.sqrt(jnp.asarray(_OFF_DIAGONAL, covs6.dtype))],
+                            -1)
+        return Features(f, jnp.sum(f * f, -1))
+    if cost == "kl":
+        outer = jnp.stack([means[..., i] * means[..., j] for i, j in _PAIRS], -1)
+        return Features(jnp.concatenate([covs6 + outer, means], -1),
+                        -0.5 * (sym6_logdet(covs6) + 3.0))
+    raise ValueError(f"unknown cost {cost!r}")
+
+
+def component_features(comp_means: jax.Array, comp_covs6: jax.Array, cost: Cost) -> Features:
+    """The components' side: frobenius g = -2 [mu~, sqrt(mult) Sigma~6], b = |g / 2|^2;
+    kl g = [mult P / 2, -P mu~], b = (mu~^T P mu~ + log det Sigma~) / 2, P = Sigma~^-1."""
+    if cost == "frobenius":
+        half = gaussian_features(comp_means, comp_covs6, cost)
+        return Features(-2.0 * half.vectors, half.offsets)
     if cost == "kl":
         prec = sym6_inverse(comp_covs6)
-        total = jnp.zeros(diff[0].shape, means.dtype)
-        for k, (i, j) in enumerate(_PAIRS):
-            # tr(P Sigma_i) + (mu_i - mu~)^T P (mu_i - mu~), one matrix entry at a time.
-            p = _OFF_DIAGONAL[k] * prec[:, k][None, :]
-            total = total + p * (covs6[:, k][:, None] + diff[i] * diff[j])
-        logdet, logdet_comp = sym6_logdet(covs6), sym6_logdet(comp_covs6)
-        return 0.5 * (total - 3.0 + logdet_comp[None, :] - logdet[:, None])
+        p_mu = _sym6_matvec(prec, comp_means)
+        mult = jnp.asarray(_OFF_DIAGONAL, prec.dtype)
+        return Features(jnp.concatenate([0.5 * mult * prec, -p_mu], -1),
+                        0.5 * (jnp.sum(comp_means * p_mu, -1) + sym6_logdet(comp_covs6)))
     raise ValueError(f"unknown cost {cost!r}")
+
+
+def cost_from_features(rows: Features, cols: Features) -> jax.Array:
+    """(s, m) costs a_i + b_j + f_i . g_j: one small matrix product.
+
+    Written as an unrolled sum over the 9 features, which XLA:CPU fuses into one pass over
+    the pairs (about 1.5x faster than its batched dot at these shapes, and 3-5x faster than
+    the direct form); the barrier keeps the component features computed once, not inside
+    that pass.
+    """
+    f, a = rows
+    g, b = jax.lax.optimization_barrier(cols)
+    total = a[:, None] + b[None, :]
+    for k in range(f.shape[-1]):
+        total = total + f[:, k][:, None] * g[:, k][None, :]
+    return total
 
 
 def random_init(key: jax.Array, valid: jax.Array, m: int) -> jax.Array:
@@ -211,12 +296,6 @@ def random_init(key: jax.Array, valid: jax.Array, m: int) -> jax.Array:
     """
     scores = jnp.where(valid, jax.random.uniform(key, valid.shape), -1.0)
     return jax.lax.top_k(scores, m)[1]
-
-
-def _assign(cost: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    assignment = jnp.argmin(cost, axis=1)
-    served = jnp.take_along_axis(cost, assignment[:, None], 1)[:, 0]
-    return assignment, served, jnp.sum(weights * served)
 
 
 def _barycentres(means, covs6, weights, assignment, m: int, moment: bool):
@@ -372,9 +451,38 @@ def initial_index(key: jax.Array, frame: BlockFrame, m: int, config: GMRConfig) 
     return seeded_init(key, frame, m, config.cost, greedy=config.init == "farthest")
 
 
-def _costs(frame: BlockFrame, comp_means, comp_covs6, config: GMRConfig) -> jax.Array:
-    c = cost_matrix(frame.x, frame.covs6, comp_means, comp_covs6, config.cost)
+def _costs(frame: BlockFrame, rows: Features | None, comp_means, comp_covs6,
+           config: GMRConfig) -> jax.Array:
+    """(s, m) costs to the used components (unused: _BIG), in `config.cost_form`."""
+    if config.cost_form == "direct":
+        c = cost_matrix(frame.x, frame.covs6, comp_means, comp_covs6, config.cost)
+    else:
+        c = cost_from_features(rows, component_features(comp_means, comp_covs6, config.cost))
     return jnp.where(frame.used[None, :], c, _BIG)
+
+
+def _assign_exact(frame: BlockFrame, rows: Features | None, comp_means, comp_covs6,
+                  config: GMRConfig):
+    """(costs, assignment, served, objective) with each served cost in the direct form.
+
+    The product form subtracts large terms (float32 round-off of about 1e-7 of |f|^2 per
+    pair), enough to pick either of two near-equal components but not to be summed into
+    the objective that the stopping rule compares at a 1e-4 tolerance.
+    """
+    costs = _costs(frame, rows, comp_means, comp_covs6, config)
+    assignment = jnp.argmin(costs, axis=1)
+    if config.cost_form == "direct":
+        served = jnp.take_along_axis(costs, assignment[:, None], 1)[:, 0]
+    else:
+        served = pair_cost(frame.x, frame.covs6, comp_means[assignment],
+                           comp_covs6[assignment], config.cost)
+    return costs, assignment, served, jnp.sum(frame.w * served)
+
+
+def _rows(frame: BlockFrame, config: GMRConfig) -> Features | None:
+    if config.cost_form == "direct":
+        return None
+    return gaussian_features(frame.x, frame.covs6, config.cost)
 
 
 def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
@@ -386,10 +494,11 @@ def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
     """
     cap = config.max_iters if max_iters is None else min(max_iters, config.max_iters)
     m = frame.used.shape[0]
+    rows = _rows(frame, config)
 
     def body(st: LoopState) -> LoopState:
-        assignment, served, objective = _assign(_costs(frame, st.means, st.covs6, config),
-                                                frame.w)
+        _, assignment, served, objective = _assign_exact(frame, rows, st.means, st.covs6,
+                                                         config)
         mass, new_means, new_covs = _barycentres(frame.x, frame.covs6, frame.w, assignment, m,
                                                  config.moment_matching)
         # An empty component keeps its place until it is re-seeded.
@@ -401,6 +510,10 @@ def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
         started = jnp.isfinite(st.previous)
         done = started & (jnp.abs(st.previous - objective) <= jnp.maximum(
             config.atol, config.rtol * st.previous))
+        if config.stop_on_cycle:
+            before = st.history[jnp.maximum(st.iterations - 2, 0)]
+            done = done | ((st.iterations >= 2) & (jnp.abs(before - objective) <= jnp.maximum(
+                config.atol, config.rtol * before)))
         history = st.history.at[st.iterations].set(objective)
         if config.stop_on_rise:
             # Back to the components that gave `previous`: the best state of a run that
@@ -424,8 +537,8 @@ def finish(frame: BlockFrame, state: LoopState, config: GMRConfig) -> BlockResul
     """The final assignment, donors and objective for the state's components."""
     m = frame.used.shape[0]
     active = jnp.any(frame.used)
-    final_cost = _costs(frame, state.means, state.covs6, config)
-    assignment, _, objective = _assign(final_cost, frame.w)
+    final_cost, assignment, _, objective = _assign_exact(frame, _rows(frame, config),
+                                                         state.means, state.covs6, config)
     mass = jax.ops.segment_sum(frame.w, assignment, num_segments=m)
     nearest = jnp.argmin(jnp.where(frame.valid[:, None], final_cost, jnp.inf), axis=0)
     return BlockResult(

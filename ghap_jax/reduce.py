@@ -90,7 +90,7 @@ class ReduceConfig:
         covariances), depth 10, atol 1e-5, eigenvalue floor 1e-6, nearest-donor colour and
         opacity."""
         base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100,
-                                     init="random", stop_on_rise=False),
+                                     init="random", stop_on_cycle=False),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
                    colour="nearest", opacity="nearest", min_variance=1e-6)
         return dataclasses.replace(base, **changes)

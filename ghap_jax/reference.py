@@ -31,7 +31,7 @@ def cost_matrix(means, covs, comp_means, comp_covs, cost: str) -> np.ndarray:
 def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,
                  init_index: np.ndarray, *, cost: str = "frobenius", moment: bool = False,
                  max_iters: int = 100, rtol: float = 1e-4, atol: float = 0.0,
-                 stop_on_rise: bool = False) -> dict:
+                 stop_on_rise: bool = False, stop_on_cycle: bool = False) -> dict:
     """Reduce one block (no padding) to len(init_index) components.
 
     Same stopping rule and empty-cluster rule as documented for ghap_jax: after each
@@ -39,7 +39,9 @@ def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,
     then the loop stops if |L_prev - L| <= max(atol, rtol * L_prev). An empty component
     is moved onto the Gaussian with the largest w_i * c_i (the first empty one per round).
     With `stop_on_rise`, a round whose objective exceeds the previous one ends the loop
-    with the components of the previous round put back.
+    with the components of the previous round put back. With `stop_on_cycle`, the loop
+    also stops (after the update) when the objective is within the tolerance of the one two
+    rounds before.
 
     Returns:
       dict with means (m, 3), covs (m, 3, 3), weights (m,), assignment (s,),
@@ -87,6 +89,9 @@ def reduce_block(means: np.ndarray, covs: np.ndarray, weights: np.ndarray,
             comp_means[empty[0]] = means[donor]
             comp_covs[empty[0]] = covs[donor]
         done = np.isfinite(prev) and abs(prev - objective) <= max(atol, rtol * prev)
+        if stop_on_cycle and len(history) >= 3:
+            two_back = history[-3] / total
+            done = done or abs(two_back - objective) <= max(atol, rtol * two_back)
         prev = objective
         if done:
             break

@@ -223,17 +223,15 @@ def test_stop_on_rise_agrees_with_numpy_reference_loop():
     means, covs, w = real_block(70)
     k = 4.0
     x, c = _block_units(means, covs, w, k)
-    runs = {}
-    for rise in (False, True):
-        config = gmr.GMRConfig(cost="frobenius", covariance_update="moment", frobenius_unit=k,
-                               rtol=1e-4, max_iters=50, stop_on_rise=rise)
-        out, init = _solve(means, covs, w, 15, config, seed=3)
-        ref = reference.reduce_block(x, c, w, init, cost="frobenius", moment=True,
-                                     max_iters=50, rtol=1e-4, stop_on_rise=rise)
-        assert int(out.iterations) == ref["iterations"]
-        np.testing.assert_array_equal(np.asarray(out.assignment), ref["assignment"])
-        np.testing.assert_allclose(float(out.objective), ref["objective"], rtol=1e-4)
-        runs[rise] = ref
+    config = gmr.GMRConfig(cost="frobenius", covariance_update="moment", frobenius_unit=k,
+                           rtol=1e-4, max_iters=50, stop_on_rise=True, stop_on_cycle=False)
+    out, init = _solve(means, covs, w, 15, config, seed=3)
+    runs = {rise: reference.reduce_block(x, c, w, init, cost="frobenius", moment=True,
+                                         max_iters=50, rtol=1e-4, stop_on_rise=rise)
+            for rise in (False, True)}
+    assert int(out.iterations) == runs[True]["iterations"]
+    np.testing.assert_array_equal(np.asarray(out.assignment), runs[True]["assignment"])
+    np.testing.assert_allclose(float(out.objective), runs[True]["objective"], rtol=1e-4)
     history = np.asarray(runs[False]["history"])
     first_rise = int(np.argmax(np.diff(history) > 0)) + 1
     assert runs[True]["iterations"] == first_rise + 1 < runs[False]["iterations"]
@@ -290,3 +288,72 @@ def test_initial_index_dispatches_on_config():
     farthest = jax.jit(gmr.seeded_init, static_argnums=(2, 3, 4))(key, frame, 5, "frobenius",
                                                                   True)
     np.testing.assert_array_equal(pick(key, frame, 5, gmr.GMRConfig(init="farthest")), farthest)
+
+
+def test_stop_on_cycle_agrees_with_numpy_reference_loop():
+    # Block 21 of the SH-3 scene at 10% (ReduceConfig's defaults, seed 0) re-seeds an empty
+    # component every round and alternates between two objectives until the cap.
+    from conftest import SH3, load
+    from ghap_jax.reduce import block_quotas
+    scene = load(SH3)
+    blocks = partition.kd_blocks_host(np.asarray(scene.means), 6)
+    quotas = block_quotas(scene.count, 6, scene.count // 10)
+    rows = blocks.index[21][blocks.mask[21]]
+    means, covs = np.asarray(scene.means)[rows], np.asarray(covariances(scene))[rows]
+    w = np.asarray(opacities(scene))[rows]
+    m, quota = int(quotas.max()), int(quotas[21])
+    key = jax.random.split(jax.random.PRNGKey(0), quotas.size)[21]
+    init = np.asarray(gmr.random_init(key, jnp.ones(len(rows), bool), m))[:quota]
+    x, c = _block_units(means, covs, w, 4.0)
+    runs = {}
+    for cycle in (False, True):
+        config = gmr.GMRConfig(cost="frobenius", covariance_update="moment", frobenius_unit=4.0,
+                               rtol=1e-4, stop_on_cycle=cycle)
+        out = jax.jit(gmr.reduce_block, static_argnames="config")(
+            jnp.asarray(means), jnp.asarray(covs), jnp.asarray(w), jnp.ones(len(rows), bool),
+            quota, jnp.asarray(init), config)
+        ref = reference.reduce_block(x, c, w, init, cost="frobenius", moment=True,
+                                     rtol=1e-4, stop_on_cycle=cycle)
+        assert int(out.iterations) == ref["iterations"]
+        np.testing.assert_array_equal(np.asarray(out.assignment), ref["assignment"])
+        np.testing.assert_allclose(float(out.objective), ref["objective"], rtol=1e-4)
+        runs[cycle] = ref
+    assert runs[False]["iterations"] == 100  # the cap
+    history = np.asarray(runs[True]["history"])
+    assert runs[True]["iterations"] < 30
+    np.testing.assert_allclose(history[-1], history[-3], rtol=1e-4)
+
+
+@pytest.mark.parametrize("cost", ["frobenius", "kl"])
+def test_product_form_of_the_cost_equals_the_direct_form(cost):
+    means, covs, _ = real_block(500)
+    # In the solver's frame: centred, and for kl in units of the rms size (scale free).
+    x = means.astype(np.float64) - means.mean(0)
+    unit = np.sqrt(np.mean(np.trace(covs, axis1=1, axis2=2)) / 3.0) if cost == "kl" else 1.0
+    x, c = x / unit, covs.astype(np.float64) / unit**2
+    comp = np.array([0, 5, 17, 40, 99])
+    # Components that are not members: merged-looking covariances (members' plus spread).
+    comp_means = x[comp] + 0.3 * x.std(0)
+    comp_covs = c[comp] + 0.5 * np.eye(3) * np.trace(c[comp], axis1=1, axis2=2)[:, None, None]
+    ref = reference.cost_matrix(x, c, comp_means, comp_covs, cost)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    ours = np.asarray(gmr.cost_from_features(
+        gmr.gaussian_features(f32(x), gmr.to_sym6(f32(c)), cost),
+        gmr.component_features(f32(comp_means), gmr.to_sym6(f32(comp_covs)), cost)))
+    scale = np.abs(ref).max()
+    np.testing.assert_allclose(ours, ref, atol=(1e-4 if cost == "kl" else 1e-6) * scale)
+    np.testing.assert_array_equal(ours.argmin(1), ref.argmin(1))
+    np.testing.assert_array_equal(ours.argmin(0), ref.argmin(0))
+    direct = np.asarray(gmr.pair_cost(f32(x), gmr.to_sym6(f32(c)), f32(comp_means[2]),
+                                      gmr.to_sym6(f32(comp_covs[2])), cost))
+    np.testing.assert_allclose(direct, ref[:, 2], rtol=1e-4, atol=1e-6 * scale)
+
+
+def test_product_and_direct_forms_solve_a_block_alike():
+    means, covs, w = real_block(900)
+    outs = [_solve(means, covs, w, 15, gmr.GMRConfig(covariance_update="moment",
+                                                     frobenius_unit=4.0, cost_form=form),
+                   seed=5)[0] for form in ("direct", "features")]
+    assert int(outs[0].iterations) == int(outs[1].iterations)
+    np.testing.assert_array_equal(np.asarray(outs[0].assignment), np.asarray(outs[1].assignment))
+    np.testing.assert_allclose(float(outs[0].objective), float(outs[1].objective), rtol=1e-5)
