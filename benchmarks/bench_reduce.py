@@ -131,7 +131,8 @@ def reference_loop(cost: str, preset: str) -> dict:
         res = reference.reduce_block(mu, cov, weights[rows],
                                      inits[b][:quotas[b]], cost=cost,
                                      moment=g.moment_matching, max_iters=g.max_iters,
-                                     rtol=g.rtol, atol=g.atol)
+                                     rtol=g.rtol, atol=g.atol, stop_on_rise=g.stop_on_rise,
+                                     stop_on_cycle=g.stop_on_cycle)
         total += res["objective"]
         iters.append(res["iterations"])
     loop_s = time.perf_counter() - t0

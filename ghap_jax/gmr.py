@@ -34,7 +34,9 @@ class GMRConfig:
         total variance, so merged Gaussians cover their members), "mean" forces the mean
         of covariances. Only "auto" guarantees a non-increasing objective.
       max_iters: iteration cap per block (reference: 100).
-      rtol: stop when |L_prev - L| <= max(atol, rtol * L_prev).
+      rtol: stop when |L_prev - L| <= max(atol, rtol * L_prev). 3e-3 (was 1e-4) saves
+        15-28% of the rounds on real scenes at 10%, objective +0.2-1.8%, held-out PSNR
+        within 0.03 dB (notes/solver.md).
       atol: absolute tolerance on the block's objective with weights normalised to sum 1
         (the reference uses atol=1e-5, rtol=0; that depends on the scene's units).
       init: how the starting components are picked among the block's Gaussians (see
@@ -67,7 +69,7 @@ class GMRConfig:
     cost: Cost = "frobenius"
     covariance_update: Literal["auto", "mean", "moment"] = "auto"
     max_iters: int = 100
-    rtol: float = 1e-4
+    rtol: float = 3e-3
     atol: float = 0.0
     frobenius_unit: float = 0.0
     init: Init = "random"
@@ -275,17 +277,14 @@ def component_features(comp_means: jax.Array, comp_covs6: jax.Array, cost: Cost)
 def cost_from_features(rows: Features, cols: Features) -> jax.Array:
     """(s, m) costs a_i + b_j + f_i . g_j: one small matrix product.
 
-    Written as an unrolled sum over the 9 features, which XLA:CPU fuses into one pass over
-    the pairs (about 1.5x faster than its batched dot at these shapes, and 3-5x faster than
-    the direct form); the barrier keeps the component features computed once, not inside
-    that pass.
+    A dot of (s, 9) by (9, m): in the solver's batched rounds on XLA:CPU it measured 2-2.5x
+    faster than the direct form's fused pass, and faster than the same sum unrolled over
+    the 9 features (which XLA fuses with the features' own computation and recomputes
+    them for every pair).
     """
     f, a = rows
-    g, b = jax.lax.optimization_barrier(cols)
-    total = a[:, None] + b[None, :]
-    for k in range(f.shape[-1]):
-        total = total + f[:, k][:, None] * g[:, k][None, :]
-    return total
+    g, b = cols
+    return a[:, None] + b[None, :] + jnp.dot(f, g.T, precision=jax.lax.Precision.HIGHEST)
 
 
 def random_init(key: jax.Array, valid: jax.Array, m: int) -> jax.Array:
@@ -299,7 +298,11 @@ def random_init(key: jax.Array, valid: jax.Array, m: int) -> jax.Array:
 
 
 def _barycentres(means, covs6, weights, assignment, m: int, moment: bool):
-    """Component weights, means and (6-vector) covariances from a hard assignment."""
+    """Component weights, means and (6-vector) covariances from a hard assignment.
+
+    (A product with the one-hot assignment matrix gives the same sums but measured 7x
+    slower than this scatter-add under vmap on XLA:CPU.)
+    """
     def cluster_sum(values):
         return jax.ops.segment_sum(values, assignment, num_segments=m)
 
