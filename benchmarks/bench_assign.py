@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
+import functools
 import os
 import time
 
@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import synthetic
-from ghap_jax import gmr
-
-R = importlib.import_module("ghap_jax.reduce")
+from ghap_jax import appearance, driver, gmr
+from ghap_jax.plan import ReduceConfig, make_plan
+from ghap_jax.scene import covariances, take
 
 
 def _best(fn, *args, repeats: int = 10) -> float:
@@ -41,18 +41,23 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=256)
     args = parser.parse_args()
     scene = synthetic.children_of(synthetic.biker(), args.n)
-    config = R.ReduceConfig()
-    blocks, depth = R.kd_partition(scene.means, config)
-    quotas, m, keys = R.solve_plan(scene.count, depth, scene.count // 10, 0)
-    sel = np.arange(args.batch)
-    batch = R.local_batch(R.take(scene, blocks.index[sel].reshape(-1)), blocks.mask[sel], config)
-    frames = jax.jit(R._frames, static_argnums=(5, 6))(
-        batch.means, batch.covs, batch.weights, batch.blocks, jnp.asarray(quotas[sel]), m,
-        config.gmr)
+    config = ReduceConfig()
+    plan = make_plan(scene.count, config, ratio=0.1)
+    blocks = driver.kd_partition(np.asarray(scene.means), plan.depth, config.partition.axis)
+    index, mask = blocks.index[:args.batch], blocks.mask[:args.batch]
+    rows = take(scene, index.reshape(-1))
+    b, s_real = index.shape
+    weights = appearance.clustering_weights(rows, config.weight, config.min_weight)
+    m = plan.components
+    frames = jax.jit(jax.vmap(functools.partial(gmr.block_frame, m=m, config=config.gmr)))(
+        jnp.asarray(rows.means).reshape(b, s_real, 3), covariances(rows).reshape(b, s_real, 3, 3),
+        jnp.where(mask, weights.reshape(b, s_real), 0.0), jnp.asarray(mask),
+        jnp.asarray(plan.quotas[:args.batch]))
+    keys = jax.random.split(jax.random.PRNGKey(0), plan.num_blocks)[:args.batch]
     s = frames.x.shape[1]
-    init = jax.vmap(lambda k, f: gmr.random_init(k, f.valid, m))(keys[sel], frames)
+    init = jax.vmap(lambda k, f: gmr.random_init(k, f.valid, m))(keys, frames)
     comps = jax.vmap(lambda f, i: (f.x[i], f.covs6[i]))(frames, init)
-    print(f"n={args.n} blocks={quotas.size} s={s} m={m} batch={args.batch} "
+    print(f"n={args.n} blocks={plan.num_blocks} s={s} m={m} batch={args.batch} "
           f"loadavg={os.getloadavg()[0]:.2f}")
     flops = 2.0 * args.batch * s * m * 9
     rows = {}

@@ -53,7 +53,7 @@ def main() -> None:
     from benchmarks import synthetic
     from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
-    from ghap_jax.reduce import ReduceConfig, reduce
+    from ghap_jax import ReduceConfig, reduce
     from ghap_jax.refine import evaluate, teacher_views
 
     if args.scene == "biker1.5m":

@@ -8,7 +8,7 @@ import json
 from conftest import DONUT
 from test_cli import _nan_ply
 
-from ghap_jax import cli, stream
+from ghap_jax import cli, driver, stream
 from ghap_jax.io import read_scene
 
 
@@ -40,7 +40,7 @@ def test_human_output_says_streamed(tmp_path, capsys):
 def test_automatic_streaming_above_the_memory_fraction(tmp_path, capsys, monkeypatch):
     assert run("reduce", DONUT, tmp_path / "small.ply", "--ratio", 0.1, "--json") == 0
     assert json.loads(capsys.readouterr().out)["streamed"] is False  # 3 MB: in memory
-    monkeypatch.setattr(cli, "AUTO_STREAM_MEMORY_FRACTION", 0.0)
+    monkeypatch.setattr(stream, "AUTO_STREAM_MEMORY_FRACTION", 0.0)
     assert run("reduce", DONUT, tmp_path / "auto.ply", "--ratio", 0.1, "--json") == 0
     assert json.loads(capsys.readouterr().out)["streamed"] is True
     assert run("reduce", DONUT, tmp_path / "off.ply", "--ratio", 0.1, "--json",
@@ -80,9 +80,8 @@ def test_drop_reports_the_count(tmp_path, capsys):
 def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
-        yield  # a generator, like the real one
 
-    monkeypatch.setattr(stream, "reduced_batches", interrupted)
+    monkeypatch.setattr(driver, "reduce_rows_jit", interrupted)
     existing = tmp_path / "keep.ply"
     existing.write_bytes(b"precious")
     assert run("reduce", DONUT, tmp_path / "out.ply", "--ratio", 0.1, "--stream") == 130

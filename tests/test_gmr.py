@@ -291,10 +291,10 @@ def test_initial_index_dispatches_on_config():
 
 
 def test_stop_on_cycle_agrees_with_numpy_reference_loop():
-    # Block 21 of the SH-3 scene at 10% (ReduceConfig's defaults, seed 0) re-seeds an empty
+    # Block 21 of the SH-3 scene at 10% (the default rule, this init) re-seeds an empty
     # component every round and alternates between two objectives until the cap.
     from conftest import SH3, load
-    from ghap_jax.reduce import block_quotas
+    from ghap_jax.plan import block_quotas
     scene = load(SH3)
     blocks = partition.kd_blocks_host(np.asarray(scene.means), 6)
     quotas = block_quotas(scene.count, 6, scene.count // 10)
