@@ -64,7 +64,7 @@ def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSetting
 
     def first_pass(args):
         frame, key = args
-        state = gmr.start_state(frame, gmr.random_init(key, frame.valid, m), config)
+        state = gmr.start_state(frame, gmr.initial_index(key, frame, m, config), config)
         return gmr.iterate(frame, state, config, max_iters=cap)
 
     b = keys.shape[0]

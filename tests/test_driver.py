@@ -3,6 +3,7 @@ scene of similar size, a pluggable quota allocation and a reusable KD partition.
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -26,18 +27,20 @@ def test_few_programs_and_no_recompilation_for_seed_batch_size_or_similar_scene(
     """Runs first in this module (caches are cleared between modules)."""
     with CompileLog() as log:
         gj.reduce(tagged, ratio=0.1, config=CONFIG)
-    # The partition, the per-block keys and the batch program; no eager operation.
-    assert log.compiled == 3, dict(log.counts)
+    # The per-block keys and the batch program (the partition is built on the host on
+    # CPU, with nothing to compile); no eager operation.
+    assert log.compiled == (2 if jax.default_backend() == "cpu" else 3), dict(log.counts)
     with CompileLog() as log:
         # 64 blocks: batch sizes 64 and 100 both make one batch of 64 blocks.
         for config in (dataclasses.replace(CONFIG, seed=7),
                        dataclasses.replace(CONFIG, batch_size=100, shard=False)):
             gj.reduce(tagged, ratio=0.1, config=config)
     assert log.compiled == 0, dict(log.counts)
-    # 2,900 Gaussians: the same padded block shape, so only the partition is new.
+    # 2,900 Gaussians: the same padded block shape, so only the partition is new (and
+    # that is not compiled on CPU).
     with CompileLog() as log:
         gj.reduce(take(tagged, np.arange(2_900)), ratio=0.1, config=CONFIG)
-    assert log.compiled == 1, dict(log.counts)
+    assert log.compiled == (0 if jax.default_backend() == "cpu" else 1), dict(log.counts)
 
 
 def test_allocation_decides_each_blocks_count_and_partition_is_reusable(tagged):

@@ -205,3 +205,155 @@ def test_config_validation():
         gmr.GMRConfig(max_iters=0)
     with pytest.raises(ValueError, match="frobenius_unit"):
         gmr.GMRConfig(frobenius_unit=-1.0)
+    with pytest.raises(ValueError, match="init"):
+        gmr.GMRConfig(init="kmeans")
+
+
+def _block_units(means, covs, w, k):
+    """The block's frame restated in NumPy: centred, unit = k x the weighted rms size."""
+    w64 = w / w.sum()
+    origin = w64 @ means
+    unit = k * np.sqrt(np.sum(w64 * np.trace(covs, axis1=1, axis2=2)) / 3.0)
+    return (means - origin) / unit, covs / unit**2
+
+
+def test_stop_on_rise_agrees_with_numpy_reference_loop():
+    # Block 70 under moment matching with the frobenius cost (not a descent) rises in
+    # round 8 of the cap-free run; the rule stops there and puts round 7's components back.
+    means, covs, w = real_block(70)
+    k = 4.0
+    x, c = _block_units(means, covs, w, k)
+    config = gmr.GMRConfig(cost="frobenius", covariance_update="moment", frobenius_unit=k,
+                           rtol=1e-4, max_iters=50, stop_on_rise=True, stop_on_cycle=False)
+    out, init = _solve(means, covs, w, 15, config, seed=3)
+    runs = {rise: reference.reduce_block(x, c, w, init, cost="frobenius", moment=True,
+                                         max_iters=50, rtol=1e-4, stop_on_rise=rise)
+            for rise in (False, True)}
+    assert int(out.iterations) == runs[True]["iterations"]
+    np.testing.assert_array_equal(np.asarray(out.assignment), runs[True]["assignment"])
+    np.testing.assert_allclose(float(out.objective), runs[True]["objective"], rtol=1e-4)
+    history = np.asarray(runs[False]["history"])
+    first_rise = int(np.argmax(np.diff(history) > 0)) + 1
+    assert runs[True]["iterations"] == first_rise + 1 < runs[False]["iterations"]
+    # The result is the best state of the run: the objective before the rise.
+    np.testing.assert_allclose(runs[True]["objective"], history[first_rise - 1], rtol=1e-9)
+
+
+def _line_block(positions, valid=None):
+    """A block of identical isotropic Gaussians on the x axis, equal weights."""
+    s = len(positions)
+    means = np.zeros((s, 3), np.float32)
+    means[:, 0] = positions
+    covs = np.broadcast_to(np.eye(3, dtype=np.float32) * 0.01, (s, 3, 3))
+    valid = np.ones(s, bool) if valid is None else np.asarray(valid)
+    return gmr.block_frame(jnp.asarray(means), jnp.asarray(covs), jnp.ones(s), jnp.asarray(valid),
+                           s, s, gmr.GMRConfig())
+
+
+def test_farthest_init_by_hand():
+    # Positions 0, 1, 2, 10, 30 and a padding row; the cost is the squared distance. From
+    # each possible first pick, the farthest-point order worked out by hand (ties go to
+    # the lower index); the padding row comes last.
+    frame = _line_block([0.0, 1.0, 2.0, 10.0, 30.0, 5.0], [True] * 5 + [False])
+    expected = {0: [0, 4, 3, 2, 1], 1: [1, 4, 3, 0, 2], 2: [2, 4, 3, 0, 1],
+                3: [3, 4, 0, 2, 1], 4: [4, 0, 3, 2, 1]}
+    keys = jax.random.split(jax.random.PRNGKey(0), 40)
+    picks = np.asarray(jax.jit(jax.vmap(
+        lambda key: gmr.seeded_init(key, frame, 6, "frobenius", greedy=True)))(keys))
+    assert set(picks[:, 0]) == set(expected)  # every first pick occurs in 40 draws
+    for row in picks:
+        assert list(row) == expected[row[0]] + [5]
+
+
+def test_kmeanspp_init_samples_by_weighted_cost():
+    # Positions 0, 1, 3: after a first pick of 0 the second is 1 with probability
+    # 1 / (1 + 9) and 2 with 9 / 10 (D^2 sampling); after 2 it is 0 with 9 / 13.
+    frame = _line_block([0.0, 1.0, 3.0])
+    keys = jax.random.split(jax.random.PRNGKey(1), 6000)
+    picks = np.asarray(jax.jit(jax.vmap(
+        lambda key: gmr.seeded_init(key, frame, 3, "frobenius", greedy=False)))(keys))
+    assert np.all(np.sort(picks, axis=1) == [0, 1, 2])  # distinct
+    for first, second, p in [(0, 2, 0.9), (2, 0, 9 / 13)]:
+        rows = picks[picks[:, 0] == first]
+        share = np.mean(rows[:, 1] == second)
+        assert abs(share - p) < 4 * np.sqrt(p * (1 - p) / len(rows)), (first, share)
+
+
+def test_initial_index_dispatches_on_config():
+    frame = _line_block([0.0, 1.0, 2.0, 10.0, 30.0])
+    key = jax.random.PRNGKey(2)
+    pick = jax.jit(gmr.initial_index, static_argnums=(2, 3))
+    np.testing.assert_array_equal(pick(key, frame, 5, gmr.GMRConfig(init="random")),
+                                  gmr.random_init(key, frame.valid, 5))
+    farthest = jax.jit(gmr.seeded_init, static_argnums=(2, 3, 4))(key, frame, 5, "frobenius",
+                                                                  True)
+    np.testing.assert_array_equal(pick(key, frame, 5, gmr.GMRConfig(init="farthest")), farthest)
+
+
+def test_stop_on_cycle_agrees_with_numpy_reference_loop():
+    # Block 21 of the SH-3 scene at 10% (the default rule, this init) re-seeds an empty
+    # component every round and alternates between two objectives until the cap.
+    from conftest import SH3, load
+    from ghap_jax.plan import block_quotas
+    scene = load(SH3)
+    blocks = partition.kd_blocks_host(np.asarray(scene.means), 6)
+    quotas = block_quotas(scene.count, 6, scene.count // 10)
+    rows = blocks.index[21][blocks.mask[21]]
+    means, covs = np.asarray(scene.means)[rows], np.asarray(covariances(scene))[rows]
+    w = np.asarray(opacities(scene))[rows]
+    m, quota = int(quotas.max()), int(quotas[21])
+    key = jax.random.split(jax.random.PRNGKey(0), quotas.size)[21]
+    init = np.asarray(gmr.random_init(key, jnp.ones(len(rows), bool), m))[:quota]
+    x, c = _block_units(means, covs, w, 4.0)
+    runs = {}
+    for cycle in (False, True):
+        config = gmr.GMRConfig(cost="frobenius", covariance_update="moment", frobenius_unit=4.0,
+                               rtol=1e-4, stop_on_cycle=cycle)
+        out = jax.jit(gmr.reduce_block, static_argnames="config")(
+            jnp.asarray(means), jnp.asarray(covs), jnp.asarray(w), jnp.ones(len(rows), bool),
+            quota, jnp.asarray(init), config)
+        ref = reference.reduce_block(x, c, w, init, cost="frobenius", moment=True,
+                                     rtol=1e-4, stop_on_cycle=cycle)
+        assert int(out.iterations) == ref["iterations"]
+        np.testing.assert_array_equal(np.asarray(out.assignment), ref["assignment"])
+        np.testing.assert_allclose(float(out.objective), ref["objective"], rtol=1e-4)
+        runs[cycle] = ref
+    assert runs[False]["iterations"] == 100  # the cap
+    history = np.asarray(runs[True]["history"])
+    assert runs[True]["iterations"] < 30
+    np.testing.assert_allclose(history[-1], history[-3], rtol=1e-4)
+
+
+@pytest.mark.parametrize("cost", ["frobenius", "kl"])
+def test_product_form_of_the_cost_equals_the_direct_form(cost):
+    means, covs, _ = real_block(500)
+    # In the solver's frame: centred, and for kl in units of the rms size (scale free).
+    x = means.astype(np.float64) - means.mean(0)
+    unit = np.sqrt(np.mean(np.trace(covs, axis1=1, axis2=2)) / 3.0) if cost == "kl" else 1.0
+    x, c = x / unit, covs.astype(np.float64) / unit**2
+    comp = np.array([0, 5, 17, 40, 99])
+    # Components that are not members: merged-looking covariances (members' plus spread).
+    comp_means = x[comp] + 0.3 * x.std(0)
+    comp_covs = c[comp] + 0.5 * np.eye(3) * np.trace(c[comp], axis1=1, axis2=2)[:, None, None]
+    ref = reference.cost_matrix(x, c, comp_means, comp_covs, cost)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    ours = np.asarray(gmr.cost_from_features(
+        gmr.gaussian_features(f32(x), gmr.to_sym6(f32(c)), cost),
+        gmr.component_features(f32(comp_means), gmr.to_sym6(f32(comp_covs)), cost)))
+    scale = np.abs(ref).max()
+    np.testing.assert_allclose(ours, ref, atol=(1e-4 if cost == "kl" else 1e-6) * scale)
+    np.testing.assert_array_equal(ours.argmin(1), ref.argmin(1))
+    np.testing.assert_array_equal(ours.argmin(0), ref.argmin(0))
+    direct = np.asarray(gmr.pair_cost(f32(x), gmr.to_sym6(f32(c)), f32(comp_means[2]),
+                                      gmr.to_sym6(f32(comp_covs[2])), cost))
+    np.testing.assert_allclose(direct, ref[:, 2], rtol=1e-4, atol=1e-6 * scale)
+
+
+def test_product_and_direct_forms_solve_a_block_alike():
+    means, covs, w = real_block(900)
+    outs = [_solve(means, covs, w, 15, gmr.GMRConfig(covariance_update="moment",
+                                                     frobenius_unit=4.0, cost_form=form),
+                   seed=5)[0] for form in ("direct", "features")]
+    assert int(outs[0].iterations) == int(outs[1].iterations)
+    np.testing.assert_array_equal(np.asarray(outs[0].assignment), np.asarray(outs[1].assignment))
+    np.testing.assert_allclose(float(outs[0].objective), float(outs[1].objective), rtol=1e-5)
