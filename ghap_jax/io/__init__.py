@@ -5,6 +5,7 @@
 | .ply | INRIA layout (SH 0-3), PlayCanvas compressed PLY | INRIA layout |
 | .splat | antimatter15 32-byte records | yes (SH degree 0) |
 | .spz | Niantic versions 2-3 (gzip), 4 (zstd, optional `zstandard`) | version 3 |
+| .sog, meta.json | PlayCanvas SOG version 2 (bundle, or folder named by its meta.json) | version 2 |
 
 Every problem is raised as `SceneFormatError` whose message names the file and the
 problem on one line; nothing here prints or exits. Writes are atomic (temporary file in
@@ -19,18 +20,26 @@ from pathlib import Path
 from ghap_jax.io._common import SceneFormatError, atomic_output, fail, validate
 from ghap_jax.io.ply import decode_ply, ply_vertex_array, write_ply
 from ghap_jax.io.splat_format import decode_splat, write_splat
+from ghap_jax.io.sog import decode_sog, write_sog, write_sog_folder
 from ghap_jax.io.spz import decode_spz, write_spz
 from ghap_jax.scene import Scene
 
-DECODERS = {".ply": decode_ply, ".splat": decode_splat, ".spz": decode_spz}
-WRITERS = {".ply": write_ply, ".splat": write_splat, ".spz": write_spz}
+DECODERS = {".ply": decode_ply, ".splat": decode_splat, ".spz": decode_spz, ".sog": decode_sog,
+            "meta.json": decode_sog}
+WRITERS = {".ply": write_ply, ".splat": write_splat, ".spz": write_spz, ".sog": write_sog,
+           "meta.json": write_sog_folder}
+
+
+def _format_key(path: Path) -> str:
+    """The DECODERS/WRITERS key of a path: its extension, or the name `meta.json` (SOG)."""
+    return "meta.json" if path.name.lower() == "meta.json" else path.suffix.lower()
 
 
 def load_scene(path: str | os.PathLike, *, on_invalid: str = "error") -> tuple[Scene, int]:
     """Read and validate a scene file, choosing the format by extension.
 
     Args:
-      path: a .ply, .splat or .spz file.
+      path: a .ply, .splat, .spz or .sog file, or the meta.json of an unbundled SOG.
       on_invalid: "error" refuses a file with invalid Gaussians (NaN/Inf values, zero
         scales or rotations); "drop" removes them. Infinite opacity logits are clamped.
 
@@ -43,7 +52,7 @@ def load_scene(path: str | os.PathLike, *, on_invalid: str = "error") -> tuple[S
     path = Path(path)
     if not path.is_file():
         raise fail(path, "no such file")
-    decoder = DECODERS.get(path.suffix.lower())
+    decoder = DECODERS.get(_format_key(path))
     if decoder is None:
         raise fail(path, f"unknown scene format '{path.suffix}' (expected "
                          f"{', '.join(DECODERS)})")
@@ -51,7 +60,7 @@ def load_scene(path: str | os.PathLike, *, on_invalid: str = "error") -> tuple[S
 
 
 def read_scene(path: str | os.PathLike) -> Scene:
-    """Read a scene file (.ply, .splat, .spz), refusing invalid Gaussians (see `load_scene`)."""
+    """Read a scene file (.ply, .splat, .spz, .sog, meta.json), refusing invalid Gaussians."""
     return load_scene(path)[0]
 
 
@@ -70,15 +79,20 @@ def read_spz(path: str | os.PathLike) -> Scene:
     return validate(Path(path), decode_spz(path))[0]
 
 
+def read_sog(path: str | os.PathLike) -> Scene:
+    """Read and validate a .sog bundle or an unbundled SOG's meta.json."""
+    return validate(Path(path), decode_sog(path))[0]
+
+
 def write_scene(scene: Scene, path: str | os.PathLike) -> None:
-    """Write a scene, choosing the format by extension (.ply, .splat, .spz)."""
+    """Write a scene, choosing the format by extension (.ply, .splat, .spz, .sog, meta.json)."""
     path = Path(path)
-    writer = WRITERS.get(path.suffix.lower())
+    writer = WRITERS.get(_format_key(path))
     if writer is None:
         raise fail(path, f"cannot write '{path.suffix}' files (use {', '.join(WRITERS)})")
     writer(scene, path)
 
 
 __all__ = ["DECODERS", "WRITERS", "SceneFormatError", "atomic_output", "load_scene",
-           "ply_vertex_array", "read_ply", "read_scene", "read_splat", "read_spz", "write_ply",
-           "write_scene", "write_splat", "write_spz"]
+           "ply_vertex_array", "read_ply", "read_scene", "read_sog", "read_splat", "read_spz", "write_ply",
+           "write_scene", "write_sog", "write_sog_folder", "write_splat", "write_spz"]

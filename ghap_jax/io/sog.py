@@ -1,0 +1,410 @@
+"""PlayCanvas SOG version 2: the `.sog` zip bundle and the unbundled `meta.json` folder.
+
+A SOG scene is a `meta.json` plus lossless WebP images whose texel i (row-major from the
+top left) holds Gaussian i, written in Morton order:
+- means_l / means_u: low and high bytes of 16-bit positions per axis (R, G, B), a linear
+  map between `means.mins` and `means.maxs` of t = sign(x) ln(|x| + 1);
+- quats: smallest three of the unit quaternion, the largest made positive, each as
+  round(255 (v sqrt(2) / 2 + 1/2)), and 252 + the largest's index (w, x, y, z) in alpha;
+- scales: three indices into one 256-entry codebook of log-scales;
+- sh0: three indices into one 256-entry codebook of f_dc, and round(255 sigmoid(opacity))
+  in alpha;
+- shN (SH degree >= 1): a k-means palette of the higher SH (`shN_centroids`, 64 entries
+  per row, coefficient j of entry e at column (e mod 64) K + j, R/G/B = channels, each an
+  index into the 256-entry `shN.codebook`) and a 16-bit label per Gaussian (`shN_labels`,
+  R low byte, G high byte).
+SOG v2 stores the PLY (RDF) frame, the frame of every Scene here, so nothing is flipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, features
+
+from ghap_jax.io._common import alpha_from_logit, atomic_output, fail, logit_from_alpha
+from ghap_jax.io._quantise import codebook_1d, morton_order, palette_kmeans
+from ghap_jax.scene import Scene, as_numpy, sh_rest_count
+
+VERSION = 2
+QUAT_TAG = 252  # quats alpha = QUAT_TAG + index of the largest component (w, x, y, z)
+PALETTE_ROW = 64  # palette entries per row of shN_centroids
+MAX_PALETTE = 1 << 16  # 16-bit labels
+_MEANS, _QUATS, _SCALES, _SH0 = "means", "quats", "scales", "sh0"
+_FILES = {"means_l": "means_l.webp", "means_u": "means_u.webp", _QUATS: "quats.webp",
+          _SCALES: "scales.webp", _SH0: "sh0.webp", "centroids": "shN_centroids.webp",
+          "labels": "shN_labels.webp"}
+# A lossless WebP of real data holds well under 1,024 texels per byte; a header claiming
+# more is refused before its pixels are allocated.
+_TEXELS_PER_BYTE = 1024
+_MAX_META_BYTES = 64 << 20
+
+
+@dataclasses.dataclass(frozen=True)
+class SogConfig:
+    """How a scene is quantised into SOG.
+
+    Attributes:
+      palette_size: SH palette entries; None picks about one per 16 Gaussians, a power of
+        two times 1,024 (at least 1,024 and at most 65,536).
+      sh_iterations: Lloyd steps of each level of the SH palette k-means.
+      codebook_iterations: at most this many Lloyd steps per 256-entry codebook.
+      webp_quality: libwebp's lossless effort 0-100 (the values stay exact at any effort;
+        more gives slightly smaller files, 100 is very slow).
+      webp_method: libwebp method 0-6 (likewise; 75 and 4 are libwebp's defaults).
+      seed: seed of the palette k-means' initial centres.
+    """
+
+    palette_size: int | None = None
+    sh_iterations: int = 10
+    codebook_iterations: int = 100
+    webp_quality: int = 75
+    webp_method: int = 4
+    seed: int = 0
+
+
+def image_shape(count: int) -> tuple[int, int]:
+    """(width, height) of the per-Gaussian images: about square, both multiples of 4."""
+    width = max(4, 4 * math.ceil(math.sqrt(count) / 4))
+    return width, max(4, 4 * math.ceil(count / width / 4))
+
+
+def default_palette_size(count: int) -> int:
+    """SH palette entries for `count` Gaussians (see `SogConfig.palette_size`)."""
+    return int(np.clip(2 ** math.floor(math.log2(max(count / 16, 1))), 1024, MAX_PALETTE))
+
+
+def log_transform(x: np.ndarray) -> np.ndarray:
+    """sign(x) ln(|x| + 1), the position transform SOG quantises in (float64)."""
+    x = np.asarray(x, np.float64)
+    return np.sign(x) * np.log1p(np.abs(x))
+
+
+def inverse_log_transform(t: np.ndarray) -> np.ndarray:
+    """Inverse of `log_transform` (float64)."""
+    t = np.asarray(t, np.float64)
+    return np.sign(t) * np.expm1(np.abs(t))
+
+
+def _check_webp() -> None:
+    if not features.check("webp"):
+        raise RuntimeError("SOG needs Pillow built with WebP support (pip install pillow)")
+
+
+def _texels(values: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(height, width, c) uint8 image of (n, c) per-Gaussian bytes, zero padded."""
+    out = np.zeros((width * height, values.shape[1]), np.uint8)
+    out[:len(values)] = values
+    return out.reshape(height, width, values.shape[1])
+
+
+def _webp(pixels: np.ndarray, config: SogConfig) -> bytes:
+    """Lossless WebP bytes of an (h, w, 3 or 4) uint8 image (RGB kept under alpha 0)."""
+    buffer = io.BytesIO()
+    mode = "RGBA" if pixels.shape[2] == 4 else "RGB"
+    Image.fromarray(np.ascontiguousarray(pixels), mode).save(
+        buffer, format="WEBP", lossless=True, quality=config.webp_quality,
+        method=config.webp_method, exact=True)
+    return buffer.getvalue()
+
+
+def _encode_quats(quats: np.ndarray) -> np.ndarray:
+    """(n, 4) bytes: smallest three (in w, x, y, z order) and the tag of the largest."""
+    q = np.asarray(quats, np.float64)
+    q = q / np.abs(q).max(axis=1, keepdims=True)  # no overflow or underflow in the norm
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    largest = np.argmax(np.abs(q), axis=1)
+    rows = np.arange(len(q))
+    q = q * np.where(q[rows, largest] < 0, -1.0, 1.0)[:, None]  # q and -q: one rotation
+    keep = np.ones_like(q, bool)
+    keep[rows, largest] = False
+    small = q[keep].reshape(-1, 3)
+    packed = np.clip(np.round(255.0 * (small * math.sqrt(0.5) + 0.5)), 0, 255)
+    return np.concatenate([packed, (QUAT_TAG + largest)[:, None]], 1).astype(np.uint8)
+
+
+def _decode_quats(path: Path, texels: np.ndarray) -> np.ndarray:
+    """(n, 4) unit (w, x, y, z) from `_encode_quats` bytes."""
+    tag = texels[:, 3].astype(np.int64) - QUAT_TAG
+    if ((tag < 0) | (tag > 3)).any():
+        raise fail(path, f"quats.webp: {int(((tag < 0) | (tag > 3)).sum())} texels whose "
+                         "alpha is no largest-component tag (252-255)")
+    small = (texels[:, :3] / 255.0 * 2.0 - 1.0) * math.sqrt(0.5)
+    largest = np.sqrt(np.clip(1.0 - np.sum(small**2, axis=1), 0.0, 1.0))
+    out = np.empty((len(texels), 4))
+    rows = np.arange(len(texels))
+    keep = np.ones_like(out, bool)
+    keep[rows, tag] = False
+    out[keep] = small.reshape(-1)
+    out[rows, tag] = largest
+    return out
+
+
+def _encode_means(means: np.ndarray) -> tuple[np.ndarray, list, list]:
+    """(n, 3) uint16 codes and the per-axis mins/maxs of the transformed positions."""
+    t = log_transform(means)
+    lo, hi = t.min(axis=0), t.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    codes = np.clip(np.round((t - lo) / span * 65535.0), 0, 65535).astype(np.uint16)
+    return codes, lo.tolist(), hi.tolist()
+
+
+def encode_sog(scene: Scene, config: SogConfig = SogConfig()) -> dict[str, bytes]:
+    """The scene as SOG v2 files: {file name: bytes}, `meta.json` included.
+
+    Args:
+      scene: n >= 1 Gaussians, SH degree 0-3 (NumPy or JAX leaves).
+      config: quantisation settings.
+
+    Returns:
+      The files of one SOG scene, as the bundle and the folder both hold them.
+    """
+    _check_webp()
+    scene = as_numpy(scene)
+    n = scene.count
+    if n == 0:
+        raise ValueError("SOG cannot store a scene without Gaussians")
+    order = morton_order(scene.means)
+    width, height = image_shape(n)
+    codes, mins, maxs = _encode_means(np.asarray(scene.means)[order])
+    scale_book, scale_idx = codebook_1d(scene.log_scales, 256, config.codebook_iterations)
+    colour_book, colour_idx = codebook_1d(scene.sh_dc, 256, config.codebook_iterations)
+    alpha = np.clip(np.round(alpha_from_logit(scene.opacity_logits) * 255.0), 0, 255)
+    images = {
+        "means_l": (codes & 0xFF).astype(np.uint8),
+        "means_u": (codes >> 8).astype(np.uint8),
+        _QUATS: _encode_quats(scene.quats)[order],
+        _SCALES: scale_idx[order],
+        _SH0: np.concatenate([colour_idx, alpha[:, None].astype(np.uint8)], 1)[order],
+    }
+    meta = {"version": VERSION, "asset": {"generator": "ghap_jax"}, "count": n,
+            _MEANS: {"mins": mins, "maxs": maxs,
+                     "files": [_FILES["means_l"], _FILES["means_u"]]},
+            _SCALES: {"codebook": scale_book.tolist(), "files": [_FILES[_SCALES]]},
+            _QUATS: {"files": [_FILES[_QUATS]]},
+            _SH0: {"codebook": colour_book.tolist(), "files": [_FILES[_SH0]]}}
+    files = {_FILES[k]: _webp(_texels(v, width, height), config)
+             for k, v in images.items()}
+    if scene.sh_degree > 0:
+        shn_meta, shn_files = _encode_shn(scene, order, width, height, config)
+        meta["shN"] = shn_meta
+        files.update(shn_files)
+    files["meta.json"] = json.dumps(meta, separators=(",", ":")).encode()
+    return files
+
+
+def _encode_shn(scene: Scene, order: np.ndarray, width: int, height: int,
+                config: SogConfig) -> tuple[dict, dict[str, bytes]]:
+    """meta.json's `shN` entry and the palette and label images."""
+    n, k = scene.count, scene.sh_rest.shape[1]
+    size = config.palette_size or default_palette_size(n)
+    if not 1 <= size <= MAX_PALETTE:
+        raise ValueError(f"SOG v2 palette_size must be 1 to {MAX_PALETTE}, got {size}")
+    palette, labels = palette_kmeans(np.asarray(scene.sh_rest).reshape(n, k * 3), size,
+                                     config.sh_iterations, config.seed)
+    book, entries = codebook_1d(palette, 256, config.codebook_iterations)
+    rows = math.ceil(len(palette) / PALETTE_ROW)
+    centroids = np.zeros((rows * PALETTE_ROW, k, 3), np.uint8)
+    centroids[:len(palette)] = entries.reshape(-1, k, 3)
+    labels = labels[order]
+    label_bytes = np.stack([labels & 0xFF, labels >> 8, np.zeros_like(labels)], 1)
+    files = {_FILES["centroids"]: _webp(centroids.reshape(rows, PALETTE_ROW * k, 3),
+                                        config),
+             _FILES["labels"]: _webp(_texels(label_bytes.astype(np.uint8), width, height),
+                                     config)}
+    meta = {"count": len(palette), "bands": scene.sh_degree, "codebook": book.tolist(),
+            "files": [_FILES["centroids"], _FILES["labels"]]}
+    return meta, files
+
+
+def write_sog(scene: Scene, path: str | os.PathLike, config: SogConfig = SogConfig()) -> None:
+    """Write the scene as a `.sog` bundle (a zip of the SOG files), atomically."""
+    files = encode_sog(scene, config)
+    with atomic_output(path) as tmp:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as bundle:
+            for name, data in files.items():
+                # WebP is compressed already; only the JSON codebooks gain from deflate.
+                method = zipfile.ZIP_DEFLATED if name.endswith(".json") else zipfile.ZIP_STORED
+                bundle.writestr(zipfile.ZipInfo(name, (1980, 1, 1, 0, 0, 0)), data,
+                                compress_type=method)
+
+
+def write_sog_folder(scene: Scene, path: str | os.PathLike,
+                     config: SogConfig = SogConfig()) -> None:
+    """Write the unbundled SOG: `path` is the meta.json, its images go beside it.
+
+    Every file is encoded before any is written; each is written atomically, meta.json
+    last, so a reader never sees a meta.json whose images are missing.
+    """
+    path = Path(path)
+    files = encode_sog(scene, config)
+    meta = files.pop("meta.json")
+    for name, data in files.items():
+        with atomic_output(path.parent / name) as tmp:
+            tmp.write_bytes(data)
+    with atomic_output(path) as tmp:
+        tmp.write_bytes(meta)
+
+
+# --- reading ---------------------------------------------------------------------------
+
+class _Files:
+    """The SOG files of a bundle or a folder, each read with its size bounded first."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.bundle = None
+        if path.suffix.lower() == ".sog":
+            try:
+                self.bundle = zipfile.ZipFile(path)
+            except (zipfile.BadZipFile, OSError) as err:
+                raise fail(path, f"not a SOG bundle (unreadable zip: {err})") from None
+
+    def size(self, name: str) -> int:
+        if "/" in name or "\\" in name or name in ("", ".", ".."):
+            raise fail(self.path, f"meta.json names a file outside the scene: {name!r}")
+        try:
+            if self.bundle is not None:
+                return self.bundle.getinfo(name).file_size
+            return (self.path.parent / name).stat().st_size
+        except (KeyError, OSError):
+            raise fail(self.path, f"missing SOG file {name!r}") from None
+
+    def read(self, name: str, limit: int) -> bytes:
+        size = self.size(name)
+        if size > limit:
+            raise fail(self.path, f"{name} holds {size:,} bytes, more than {limit:,} allowed")
+        try:
+            if self.bundle is not None:
+                data = self.bundle.read(name)
+            else:
+                data = (self.path.parent / name).read_bytes()
+        except (zipfile.BadZipFile, OSError, ValueError) as err:
+            raise fail(self.path, f"cannot read {name} ({err})") from None
+        if len(data) != size:
+            raise fail(self.path, f"{name} is truncated")
+        return data
+
+    def image(self, name: str, min_texels: int, channels: int) -> tuple[np.ndarray, int]:
+        """(texels (w h, channels) uint8, width) of a WebP image of >= min_texels texels."""
+        data = self.read(name, 1 << 31)
+        try:
+            with Image.open(io.BytesIO(data), formats=["WEBP"]) as img:
+                width, height = img.size
+                if width * height > _TEXELS_PER_BYTE * len(data) + (1 << 20):
+                    raise fail(self.path, f"{name} claims {width}x{height} texels in "
+                                          f"{len(data):,} bytes (corrupt or hostile)")
+                if width * height < min_texels:
+                    raise fail(self.path, f"{name} is {width}x{height}, too small for "
+                                          f"{min_texels:,} entries")
+                pixels = np.asarray(img.convert("RGBA"))
+        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+            if isinstance(err, ValueError) and str(err).startswith(str(self.path)):
+                raise
+            raise fail(self.path, f"{name} is no readable WebP image ({err})") from None
+        return pixels.reshape(-1, 4)[:, :channels], width
+
+
+def _meta_field(path: Path, meta: dict, key: str, *fields: str) -> dict:
+    entry = meta.get(key)
+    if not isinstance(entry, dict) or any(f not in entry for f in fields):
+        raise fail(path, f"meta.json has no valid {key!r} entry (needs {', '.join(fields)})")
+    return entry
+
+
+def _codebook(path: Path, entry: dict, key: str) -> np.ndarray:
+    book = np.asarray(entry["codebook"], np.float64)
+    if book.ndim != 1 or not 1 <= len(book) <= 256 or not np.isfinite(book).all():
+        raise fail(path, f"meta.json {key}.codebook must hold 1-256 finite numbers")
+    return np.concatenate([book, np.full(256 - len(book), np.nan)])  # bad index -> NaN
+
+
+def _file(path: Path, entry: dict, key: str, index: int = 0) -> str:
+    names = entry["files"]
+    if not isinstance(names, list) or len(names) <= index or not isinstance(names[index], str):
+        raise fail(path, f"meta.json {key}.files lacks file {index + 1}")
+    return names[index]
+
+
+def read_sog_meta(files: _Files) -> dict:
+    """The parsed meta.json of a bundle or folder (checked to be SOG version 2)."""
+    path = files.path
+    name = path.name if files.bundle is None else "meta.json"
+    try:
+        meta = json.loads(files.read(name, _MAX_META_BYTES))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise fail(path, f"meta.json is not valid JSON ({err})") from None
+    if not isinstance(meta, dict):
+        raise fail(path, "meta.json is not a JSON object")
+    if meta.get("version") != VERSION:
+        raise fail(path, f"SOG version {meta.get('version')!r} is not supported (only 2)")
+    count = meta.get("count")
+    if not isinstance(count, int) or isinstance(count, bool) or count <= 0:
+        raise fail(path, f"meta.json count must be a positive integer, got {count!r}")
+    return meta
+
+
+def decode_sog(path: str | os.PathLike) -> Scene:
+    """Decode a `.sog` bundle or an unbundled SOG (`path` its meta.json) into a Scene.
+
+    Raises:
+      SceneFormatError: naming the file and the problem (bad JSON, missing or corrupt
+        images, images too small for the count, bad tags or labels).
+    """
+    path = Path(path)
+    files = _Files(path)
+    meta = read_sog_meta(files)
+    n = meta["count"]
+    means = _meta_field(path, meta, _MEANS, "mins", "maxs", "files")
+    lo, hi = (np.asarray(means[k], np.float64) for k in ("mins", "maxs"))
+    if lo.shape != (3,) or hi.shape != (3,) or not np.isfinite(np.r_[lo, hi]).all():
+        raise fail(path, "meta.json means.mins and means.maxs must be 3 finite numbers each")
+    low = files.image(_file(path, means, _MEANS, 0), n, 3)[0][:n].astype(np.float64)
+    high = files.image(_file(path, means, _MEANS, 1), n, 3)[0][:n].astype(np.float64)
+    span = np.where(hi - lo != 0, hi - lo, 1.0)
+    xyz = inverse_log_transform(lo + span * (low + 256.0 * high) / 65535.0)
+    quat_entry = _meta_field(path, meta, _QUATS, "files")
+    quats = _decode_quats(path, files.image(_file(path, quat_entry, _QUATS), n, 4)[0][:n])
+    scale_entry = _meta_field(path, meta, _SCALES, "codebook", "files")
+    scales = _codebook(path, scale_entry, _SCALES)[
+        files.image(_file(path, scale_entry, _SCALES), n, 3)[0][:n]]
+    sh0_entry = _meta_field(path, meta, _SH0, "codebook", "files")
+    sh0 = files.image(_file(path, sh0_entry, _SH0), n, 4)[0][:n]
+    dc = _codebook(path, sh0_entry, _SH0)[sh0[:, :3]]
+    sh_rest = _decode_shn(path, files, meta, n)
+    for label, values in (("scales", scales), ("sh0", dc), ("shN", sh_rest)):
+        if np.isnan(values).any():
+            raise fail(path, f"{label} indices point past the end of their codebook")
+    return Scene(xyz.astype(np.float32), scales.astype(np.float32), quats.astype(np.float32),
+                 logit_from_alpha(sh0[:, 3] / 255.0), dc.astype(np.float32),
+                 sh_rest.astype(np.float32), {})
+
+
+def _decode_shn(path: Path, files: _Files, meta: dict, n: int) -> np.ndarray:
+    """(n, K, 3) higher SH from the palette, or (n, 0, 3) without `shN`."""
+    if "shN" not in meta:
+        return np.zeros((n, 0, 3))
+    entry = _meta_field(path, meta, "shN", "count", "bands", "codebook", "files")
+    bands, count = entry["bands"], entry["count"]
+    if bands not in (1, 2, 3) or not isinstance(count, int) or not 1 <= count <= MAX_PALETTE:
+        raise fail(path, f"meta.json shN needs bands 1-3 and count 1-{MAX_PALETTE}, got "
+                         f"{bands!r} and {count!r}")
+    k = sh_rest_count(bands)
+    texels, width = files.image(_file(path, entry, "shN", 0), count * k, 3)
+    if width != PALETTE_ROW * k:
+        raise fail(path, f"shN_centroids is {width} wide, expected {PALETTE_ROW * k} for "
+                         f"{bands} bands")
+    palette = _codebook(path, entry, "shN")[texels[:count * k]].reshape(count, k, 3)
+    label_texels = files.image(_file(path, entry, "shN", 1), n, 3)[0][:n].astype(np.int64)
+    labels = label_texels[:, 0] | (label_texels[:, 1] << 8)
+    if labels.max() >= count:
+        raise fail(path, f"shN_labels holds label {int(labels.max())} but the palette has "
+                         f"{count} entries")
+    return palette[labels]
