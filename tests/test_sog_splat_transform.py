@@ -1,0 +1,29 @@
+"""splat-transform (PlayCanvas's own reader) decodes our .sog and our meta.json folder to
+.ply, and what it reads is what we wrote, within the SOG v2 quantisation bounds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from _splat_transform import run
+from conftest import SH3, load
+from ghap_jax.io import read_scene, write_scene
+from test_sog import _subset, check_within_bounds
+
+
+def test_splat_transform_reads_our_bundle_and_folder(tmp_path):
+    scene = _subset(load(SH3), 3000, seed=3)
+    write_scene(scene, tmp_path / "ours.sog")
+    (tmp_path / "folder").mkdir()
+    write_scene(scene, tmp_path / "folder" / "meta.json")
+    run(tmp_path / "ours.sog", tmp_path / "bundle.ply")
+    run(tmp_path / "folder" / "meta.json", tmp_path / "folder.ply")
+    ours = read_scene(tmp_path / "ours.sog")
+    for name in ("bundle.ply", "folder.ply"):
+        theirs = read_scene(tmp_path / name)
+        assert theirs.count == scene.count and theirs.sh_degree == 3
+        check_within_bounds(scene, theirs, exact_sh=False)
+        # and splat-transform decodes every value exactly as our reader does
+        for field in ("means", "log_scales", "quats", "sh_dc", "sh_rest"):
+            np.testing.assert_allclose(getattr(theirs, field), getattr(ours, field),
+                                       rtol=1e-6, atol=1e-7)
