@@ -27,3 +27,18 @@ def test_splat_transform_reads_our_bundle_and_folder(tmp_path):
         for field in ("means", "log_scales", "quats", "sh_dc", "sh_rest"):
             np.testing.assert_allclose(getattr(theirs, field), getattr(ours, field),
                                        rtol=1e-6, atol=1e-7)
+
+
+def test_splat_transform_reads_our_streamed_sog_levels(tmp_path):
+    from ghap_jax.io.lod import LodLayout, write_lod
+    from test_lod import check_level_means, synthetic_levels
+
+    levels = synthetic_levels(2000)
+    write_lod(levels, tmp_path / "lod", layout=LodLayout(leaf_gaussians=300, file_gaussians=900))
+    for level, scene in enumerate(levels):
+        out = tmp_path / f"level{level}.ply"
+        run(tmp_path / "lod" / "lod-meta.json", "-L", str(level), out)
+        theirs = read_scene(out)
+        assert theirs.count == scene.count and theirs.sh_degree == 3
+        check_level_means(np.asarray(theirs.means, np.float64),
+                          np.asarray(scene.means, np.float64))

@@ -156,12 +156,15 @@ def _encode_means(means: np.ndarray) -> tuple[np.ndarray, list, list]:
     return codes, lo.tolist(), hi.tolist()
 
 
-def encode_sog(scene: Scene, config: SogConfig = SogConfig()) -> dict[str, bytes]:
+def encode_sog(scene: Scene, config: SogConfig = SogConfig(), *,
+               order: np.ndarray | None = None) -> dict[str, bytes]:
     """The scene as SOG v2 files: {file name: bytes}, `meta.json` included.
 
     Args:
       scene: n >= 1 Gaussians, SH degree 0-3 (NumPy or JAX leaves).
       config: quantisation settings.
+      order: (n,) permutation giving the Gaussian of each texel; default Morton order.
+        (Streamed SOG keeps each tree leaf's Gaussians contiguous.)
 
     Returns:
       The files of one SOG scene, as the bundle and the folder both hold them.
@@ -171,7 +174,9 @@ def encode_sog(scene: Scene, config: SogConfig = SogConfig()) -> dict[str, bytes
     n = scene.count
     if n == 0:
         raise ValueError("SOG cannot store a scene without Gaussians")
-    order = morton_order(scene.means)
+    order = morton_order(scene.means) if order is None else np.asarray(order)
+    if order.shape != (n,) or not np.array_equal(np.sort(order), np.arange(n)):
+        raise ValueError(f"order must be a permutation of the {n} Gaussians")
     width, height = image_shape(n)
     codes, mins, maxs = _encode_means(np.asarray(scene.means)[order])
     scale_book, scale_idx = codebook_1d(scene.log_scales, 256, config.codebook_iterations)
@@ -236,15 +241,16 @@ def write_sog(scene: Scene, path: str | os.PathLike, config: SogConfig = SogConf
                                 compress_type=method)
 
 
-def write_sog_folder(scene: Scene, path: str | os.PathLike,
-                     config: SogConfig = SogConfig()) -> None:
+def write_sog_folder(scene: Scene, path: str | os.PathLike, config: SogConfig = SogConfig(),
+                     *, order: np.ndarray | None = None) -> None:
     """Write the unbundled SOG: `path` is the meta.json, its images go beside it.
 
     Every file is encoded before any is written; each is written atomically, meta.json
-    last, so a reader never sees a meta.json whose images are missing.
+    last, so a reader never sees a meta.json whose images are missing. `order` as in
+    `encode_sog`.
     """
     path = Path(path)
-    files = encode_sog(scene, config)
+    files = encode_sog(scene, config, order=order)
     meta = files.pop("meta.json")
     for name, data in files.items():
         with atomic_output(path.parent / name) as tmp:

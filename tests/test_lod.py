@@ -1,0 +1,122 @@
+"""LOD chains and streamed SOG: the tree, the chunk files and the levels, checked by walking
+the written lod-meta.json independently and decoding every chunk."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from conftest import SH3, load
+from ghap_jax.io import SceneFormatError
+from ghap_jax.io.lod import LodLayout, write_lod
+from ghap_jax.io.sog import decode_sog
+from ghap_jax.lod import LodConfig, lod_levels
+from ghap_jax.scene import take
+from test_sog import _subset
+
+
+def synthetic_levels(n=3000):
+    """Three nested subsets of a real SH-3 scene (no reduction needed to test the format)."""
+    scene = _subset(load(SH3), n, seed=5)
+    rng = np.random.default_rng(0)
+    return [scene] + [take(scene, np.sort(rng.choice(n, n // k, replace=False))) for k in (2, 4)]
+
+
+def _walk(node, leaves):
+    assert "bound" in node and len(node["bound"]["min"]) == 3
+    if "children" in node:
+        assert "lods" not in node and len(node["children"]) >= 1
+        for child in node["children"]:
+            assert np.all(np.array(child["bound"]["min"]) >= np.array(node["bound"]["min"]))
+            assert np.all(np.array(child["bound"]["max"]) <= np.array(node["bound"]["max"]))
+            _walk(child, leaves)
+    else:
+        leaves.append(node)
+
+
+def check_level_means(got: np.ndarray, want: np.ndarray) -> None:
+    """The same set of centres up to SOG's 16-bit position quantisation (nearest match)."""
+    assert len(got) == len(want)
+    t = np.sign(want) * np.log1p(np.abs(want))
+    step = (t.max(0) - t.min(0)) / 65535.0
+    bound = np.linalg.norm((np.abs(want).max(0) + 1) * np.expm1(step))
+    assert cKDTree(want).query(got)[0].max() <= bound  # every centre read was written
+    assert cKDTree(got).query(want)[0].max() <= bound  # and every centre written was read
+
+
+def test_streamed_sog_tree_and_chunks(tmp_path):
+    levels = synthetic_levels()
+    out = tmp_path / "lod"
+    meta = write_lod(levels, out, layout=LodLayout(leaf_gaussians=400, file_gaussians=1000))
+    on_disk = json.loads((out / "lod-meta.json").read_text())
+    assert on_disk == meta and meta["version"] == 1 and meta["lodLevels"] == 3
+    assert meta["counts"] == [s.count for s in levels] and meta["count"] == sum(meta["counts"])
+    leaves = []
+    _walk(meta["tree"], leaves)
+    assert len(leaves) >= 3000 // 400
+    files = [decode_sog(out / name) for name in meta["filenames"]]
+    used = [np.zeros(f.count, int) for f in files]
+    per_level = {lvl: [] for lvl in range(3)}
+    for leaf in leaves:
+        lo, hi = np.array(leaf["bound"]["min"]), np.array(leaf["bound"]["max"])
+        for key, ref in leaf["lods"].items():
+            part = files[ref["file"]].means[ref["offset"]:ref["offset"] + ref["count"]]
+            assert ref["count"] > 0 and np.all(part >= lo - 1e-4) and np.all(part <= hi + 1e-4)
+            used[ref["file"]][ref["offset"]:ref["offset"] + ref["count"]] += 1
+            per_level[int(key)].append(np.asarray(part))
+            assert meta["filenames"][ref["file"]].startswith(f"{key}_")
+    assert all((u == 1).all() for u in used)  # every texel of every file, exactly once
+    for lvl, parts in per_level.items():
+        check_level_means(np.concatenate(parts), np.asarray(levels[lvl].means, np.float64))
+    assert all(f.count <= 1000 for f in files)
+
+
+def test_existing_output_is_not_overwritten(tmp_path):
+    (tmp_path / "lod").mkdir()
+    (tmp_path / "lod" / "mine.txt").write_text("user data")
+    with pytest.raises(SceneFormatError, match="not empty"):
+        write_lod(synthetic_levels(400), tmp_path / "lod")
+    assert (tmp_path / "lod" / "mine.txt").read_text() == "user data"
+
+
+def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
+    import ghap_jax.io.lod as lod
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(lod, "write_sog_folder", broken)
+    with pytest.raises(OSError):
+        write_lod(synthetic_levels(400), tmp_path / "lod")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_lod_levels_counts_and_sources(monkeypatch):
+    import ghap_jax.lod as lod
+
+    calls = []
+
+    def fake_reduce(scene, *, count, config):  # the first `count` Gaussians, recorded
+        calls.append((scene.count, count))
+        return take(scene, np.arange(count)), "info"
+
+    monkeypatch.setattr(lod, "reduce", fake_reduce)
+    scene = _subset(load(SH3), 1200, seed=2)
+    full = lod_levels(scene, LodConfig((1.0, 0.5, 0.25), "full"))
+    assert calls == [(1200, 600), (1200, 300)]
+    calls.clear()
+    chain = lod_levels(scene, LodConfig((0.9, 0.5, 0.25), "chain"))
+    assert calls == [(1200, 1080), (1080, 600), (600, 300)]
+    assert [lv.scene.count for lv in full] == [1200, 600, 300]
+    assert [lv.scene.count for lv in chain] == [1080, 600, 300]
+    assert full[0].scene is scene and full[0].info is None and full[1].info == "info"
+
+
+@pytest.mark.parametrize("fractions", [(0.5, 1.0), (1.0, 1.0), (1.0, 0.0), ()])
+def test_bad_fractions(fractions):
+    with pytest.raises(ValueError, match="strictly decreasing"):
+        LodConfig(fractions)
