@@ -120,3 +120,41 @@ def test_lod_levels_counts_and_sources(monkeypatch):
 def test_bad_fractions(fractions):
     with pytest.raises(ValueError, match="strictly decreasing"):
         LodConfig(fractions)
+
+
+def _lod_cli(argv):
+    import argparse
+
+    from ghap_jax.cli_lod import add_parser
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.run(args)
+
+
+@pytest.mark.slow
+def test_lod_command_end_to_end(tmp_path, capsys):
+    from _splat_transform import run
+    from ghap_jax.io import read_scene, write_scene
+
+    scene = _subset(load(SH3), 600, seed=7)
+    write_scene(scene, tmp_path / "in.ply")
+    code = _lod_cli(["lod", str(tmp_path / "in.ply"), str(tmp_path / "out"), "--levels",
+                     "1,0.5", "--report-sizes", "48", "--report-views", "2", "--json"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [lv["count"] for lv in report["levels"]] == [600, 300]
+    assert report["levels"][0]["psnr"] is None  # level 0 is the input itself
+    assert 10.0 < report["levels"][1]["psnr"]["48"] < 80.0
+    run(tmp_path / "out" / "lod-meta.json", "-L", "1", tmp_path / "l1.ply")
+    assert read_scene(tmp_path / "l1.ply").count == 300
+    with pytest.raises(SceneFormatError, match="not empty"):  # never over an existing output
+        _lod_cli(["lod", str(tmp_path / "in.ply"), str(tmp_path / "out")])
+
+
+@pytest.mark.parametrize("levels", ["0.5,1", "1,abc", "1,0", ""])
+def test_lod_command_rejects_bad_levels(tmp_path, levels):
+    with pytest.raises(SystemExit) as err:
+        _lod_cli(["lod", "in.ply", str(tmp_path / "o"), "--levels", levels])
+    assert err.value.code == 2

@@ -233,3 +233,17 @@ def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(OSError):
         write_sog(scene, tmp_path / "s.sog")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_convert_command_writes_sog_bundle_and_folder(tmp_path, capsys):
+    from ghap_jax.cli import main
+
+    scene = _subset(load(SH3), 300)
+    write_scene(scene, tmp_path / "in.ply")
+    assert main(["convert", str(tmp_path / "in.ply"), str(tmp_path / "out.sog")]) == 0
+    (tmp_path / "f").mkdir()
+    assert main(["convert", str(tmp_path / "in.ply"), str(tmp_path / "f" / "meta.json")]) == 0
+    assert read_scene(tmp_path / "out.sog").count == read_scene(tmp_path / "f" / "meta.json").count
+    assert main(["convert", str(tmp_path / "in.ply"), str(tmp_path / "other.json")]) == 1
+    assert "named meta.json" in capsys.readouterr().err
+    assert not (tmp_path / "other.json").exists()

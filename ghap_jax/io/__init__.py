@@ -5,7 +5,7 @@
 | .ply | INRIA layout (SH 0-3), PlayCanvas compressed PLY | INRIA layout |
 | .splat | antimatter15 32-byte records | yes (SH degree 0) |
 | .spz | Niantic versions 2-3 (gzip), 4 (zstd, optional `zstandard`) | version 3 |
-| .sog, meta.json | PlayCanvas SOG version 2 (bundle, or folder named by its meta.json) | version 2 |
+| .sog, meta.json | PlayCanvas SOG version 2 (zip bundle, or folder named by its meta.json) | version 2 |
 
 Every problem is raised as `SceneFormatError` whose message names the file and the
 problem on one line; nothing here prints or exits. Writes are atomic (temporary file in
@@ -25,14 +25,9 @@ from ghap_jax.io.spz import decode_spz, write_spz
 from ghap_jax.scene import Scene
 
 DECODERS = {".ply": decode_ply, ".splat": decode_splat, ".spz": decode_spz, ".sog": decode_sog,
-            "meta.json": decode_sog}
+            ".json": decode_sog}  # a .json scene is an unbundled SOG's meta.json
 WRITERS = {".ply": write_ply, ".splat": write_splat, ".spz": write_spz, ".sog": write_sog,
-           "meta.json": write_sog_folder}
-
-
-def _format_key(path: Path) -> str:
-    """The DECODERS/WRITERS key of a path: its extension, or the name `meta.json` (SOG)."""
-    return "meta.json" if path.name.lower() == "meta.json" else path.suffix.lower()
+           ".json": write_sog_folder}
 
 
 def load_scene(path: str | os.PathLike, *, on_invalid: str = "error") -> tuple[Scene, int]:
@@ -52,7 +47,7 @@ def load_scene(path: str | os.PathLike, *, on_invalid: str = "error") -> tuple[S
     path = Path(path)
     if not path.is_file():
         raise fail(path, "no such file")
-    decoder = DECODERS.get(_format_key(path))
+    decoder = DECODERS.get(path.suffix.lower())
     if decoder is None:
         raise fail(path, f"unknown scene format '{path.suffix}' (expected "
                          f"{', '.join(DECODERS)})")
@@ -87,7 +82,7 @@ def read_sog(path: str | os.PathLike) -> Scene:
 def write_scene(scene: Scene, path: str | os.PathLike) -> None:
     """Write a scene, choosing the format by extension (.ply, .splat, .spz, .sog, meta.json)."""
     path = Path(path)
-    writer = WRITERS.get(_format_key(path))
+    writer = WRITERS.get(path.suffix.lower())
     if writer is None:
         raise fail(path, f"cannot write '{path.suffix}' files (use {', '.join(WRITERS)})")
     writer(scene, path)

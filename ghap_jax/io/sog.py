@@ -250,8 +250,11 @@ def write_sog_folder(scene: Scene, path: str | os.PathLike, config: SogConfig = 
     `encode_sog`.
     """
     path = Path(path)
+    if path.name != "meta.json":  # readers find an unbundled SOG by this name
+        raise fail(path, "an unbundled SOG must be written as a file named meta.json")
     files = encode_sog(scene, config, order=order)
     meta = files.pop("meta.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
     for name, data in files.items():
         with atomic_output(path.parent / name) as tmp:
             tmp.write_bytes(data)
