@@ -72,8 +72,8 @@ def check_within_bounds(original: Scene, decoded: Scene, exact_sh: bool) -> None
     small = np.ones_like(q, bool)
     small[np.arange(len(q)), largest] = False
     assert np.abs(got[small] - q[small]).max() <= H_QUAT + 1e-6
-    # the largest is rebuilt from unit norm; it is >= 1/2, so its error is at most
-    # |d(|v|^2)| / (2 * 1/2 - ...) -- bounded here by the whole-vector distance
+    # The largest, rebuilt as sqrt(1 - |v|^2), is >= 1/2 and its gradient in v has norm
+    # |v| / w <= sqrt(3), so the whole vector moves at most sqrt(1 + 3) |dv| <= 2 sqrt(3) h.
     assert np.linalg.norm(got - q, axis=1).max() <= 2 * math.sqrt(3) * H_QUAT + 1e-6
 
     for field in ("log_scales", "sh_dc"):

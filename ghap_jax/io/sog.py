@@ -305,19 +305,21 @@ class _Files:
         """(texels (w h, channels) uint8, width) of a WebP image of >= min_texels texels."""
         data = self.read(name, 1 << 31)
         try:
-            with Image.open(io.BytesIO(data), formats=["WEBP"]) as img:
-                width, height = img.size
-                if width * height > _TEXELS_PER_BYTE * len(data) + (1 << 20):
-                    raise fail(self.path, f"{name} claims {width}x{height} texels in "
-                                          f"{len(data):,} bytes (corrupt or hostile)")
-                if width * height < min_texels:
-                    raise fail(self.path, f"{name} is {width}x{height}, too small for "
-                                          f"{min_texels:,} entries")
-                pixels = np.asarray(img.convert("RGBA"))
-        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
-            if isinstance(err, ValueError) and str(err).startswith(str(self.path)):
-                raise
+            img = Image.open(io.BytesIO(data), formats=["WEBP"])
+        except (OSError, SyntaxError, ValueError) as err:
             raise fail(self.path, f"{name} is no readable WebP image ({err})") from None
+        with img:
+            width, height = img.size  # from the header: checked before any pixel is decoded
+            if width * height > _TEXELS_PER_BYTE * len(data) + (1 << 20):
+                raise fail(self.path, f"{name} claims {width}x{height} texels in "
+                                      f"{len(data):,} bytes (corrupt or hostile)")
+            if width * height < min_texels:
+                raise fail(self.path, f"{name} is {width}x{height}, too small for "
+                                      f"{min_texels:,} entries")
+            try:
+                pixels = np.asarray(img.convert("RGBA"))
+            except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+                raise fail(self.path, f"{name} is no readable WebP image ({err})") from None
         return pixels.reshape(-1, 4)[:, :channels], width
 
 
