@@ -123,14 +123,9 @@ def test_bad_fractions(fractions):
 
 
 def _lod_cli(argv):
-    import argparse
+    from ghap_jax.cli import main
 
-    from ghap_jax.cli_lod import add_parser
-
-    parser = argparse.ArgumentParser()
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.run(args)
+    return main(argv)
 
 
 @pytest.mark.slow
@@ -149,12 +144,12 @@ def test_lod_command_end_to_end(tmp_path, capsys):
     assert 10.0 < report["levels"][1]["psnr"]["48"] < 80.0
     run(tmp_path / "out" / "lod-meta.json", "-L", "1", tmp_path / "l1.ply")
     assert read_scene(tmp_path / "l1.ply").count == 300
-    with pytest.raises(SceneFormatError, match="not empty"):  # never over an existing output
-        _lod_cli(["lod", str(tmp_path / "in.ply"), str(tmp_path / "out")])
+    # never over an existing output: a usage error, before any work
+    assert _lod_cli(["lod", str(tmp_path / "in.ply"), str(tmp_path / "out")]) == 2
+    assert "not empty" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("levels", ["0.5,1", "1,abc", "1,0", ""])
-def test_lod_command_rejects_bad_levels(tmp_path, levels):
-    with pytest.raises(SystemExit) as err:
-        _lod_cli(["lod", "in.ply", str(tmp_path / "o"), "--levels", levels])
-    assert err.value.code == 2
+def test_lod_command_rejects_bad_levels(tmp_path, levels, capsys):
+    assert _lod_cli(["lod", "in.ply", str(tmp_path / "o"), "--levels", levels]) == 2
+    assert "fractions" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""`ghap-jax convert IN OUT`: between .ply, .splat and .spz (the format follows OUT)."""
+"""`ghap-jax convert IN OUT`: between .ply, .splat, .spz and SOG (the format follows OUT)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from ghap_jax.cli import _common
 
 def add_parser(subparsers) -> None:
     """Register `convert`."""
-    parser = subparsers.add_parser("convert", help="convert between .ply, .splat and .spz")
+    parser = subparsers.add_parser("convert", help="convert between .ply, .splat, .spz, .sog "
+                                       "and SOG folders (DIR/meta.json)")
     parser.add_argument("input")
     parser.add_argument("output", help="output file; the format follows its extension")
     _common.add_force(parser)

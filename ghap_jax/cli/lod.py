@@ -9,11 +9,10 @@ renders on orbit rigs at two sizes.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
-EXIT_OK, EXIT_DATA = 0, 1
+from ghap_jax.cli import _common
 
 
 def _fractions(text: str) -> tuple[float, ...]:
@@ -54,28 +53,32 @@ def add_parser(subparsers) -> None:
     p.add_argument("--report-sizes", type=_sizes, default=(256, 512), metavar="S,S",
                    help="orbit image sizes for the PSNR report (default 256,512; empty: no "
                         "report)")
-    p.add_argument("--report-views", type=int, default=12, help="orbit views per size")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--report-views", type=_common.positive_int, default=12,
+                   help="orbit views per size (default 12)")
+    _common.add_on_invalid(p)
+    _common.add_json(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Build, write and report the chain; returns the exit code."""
-    from ghap_jax.io import SceneFormatError, load_scene
     from ghap_jax.io.lod import LOD_META, write_lod
     from ghap_jax.lod import LodConfig, lod_levels, lod_report
     from ghap_jax.reduce import ReduceConfig
 
     outdir = Path(args.outdir)
     if outdir.exists() and (not outdir.is_dir() or any(outdir.iterdir())):
-        raise SceneFormatError(f"{outdir}: output folder exists and is not empty "
-                               "(not overwritten)")
+        raise _common.UsageError(f"{outdir}: output folder exists and is not empty "
+                                 "(not overwritten)")
+    if not outdir.parent.is_dir():
+        raise _common.UsageError(f"{outdir}: folder {outdir.parent} does not exist")
     t0 = time.perf_counter()
-    full, _ = load_scene(args.input)
+    full = _common.read_scene(args.input, args.on_invalid)
     config = LodConfig(args.levels, args.source, ReduceConfig(seed=args.seed))
     levels = lod_levels(full, config)
     t1 = time.perf_counter()
-    write_lod([lv.scene for lv in levels], outdir)
+    with _common.refusals(outdir, output=outdir):
+        write_lod([lv.scene for lv in levels], outdir)
     t2 = time.perf_counter()
     scores = (lod_report(full, [lv.scene for lv in levels], args.report_sizes,
                          args.report_views) if args.report_sizes else None)
@@ -88,12 +91,12 @@ def run(args: argparse.Namespace) -> int:
               "seconds": {"reduce": round(t1 - t0, 3), "write": round(t2 - t1, 3),
                           "report": round(time.perf_counter() - t2, 3)}}
     if args.json:
-        print(json.dumps(report))
-        return EXIT_OK
+        _common.print_json(report)
+        return _common.EXIT_OK
     print(f"{args.input} -> {outdir / LOD_META} ({args.source} source)")
     for row in report["levels"]:
         psnr = ("full scene" if row["psnr"] is None and scores else
                 ", ".join(f"{k}px {v:.2f} dB" for k, v in (row["psnr"] or {}).items()))
         print(f"  level {row['level']}: {row['count']:>10,} Gaussians ({row['fraction']:g})  "
               f"{psnr}")
-    return EXIT_OK
+    return _common.EXIT_OK
