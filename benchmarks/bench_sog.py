@@ -62,7 +62,7 @@ def timed(fn, *args) -> float:
 
 def biker_rows(work: Path, views: int) -> dict:
     from ghap_jax.io import read_scene, write_scene
-    from ghap_jax.reduce import reduce
+    from ghap_jax.driver import reduce
 
     full = read_scene(BIKER)
     reduced, _ = reduce(full, ratio=0.1)

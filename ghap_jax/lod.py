@@ -2,7 +2,8 @@
 
 Level 0 is the most detailed. Each level is `reduce` of the full scene to its fraction
 ("full", the default: measured to look better, see notes/sog.md) or of the previous level
-("chain"). `lod_report` scores every level against the full scene's renders, and
+("chain"). With the full scene as source, one KD partition of it serves every level.
+`lod_report` scores every level against the full scene's renders, and
 `ghap_jax.io.lod.write_lod` writes the chain as PlayCanvas streamed SOG.
 """
 
@@ -12,7 +13,10 @@ import dataclasses
 import time
 from typing import Literal, Sequence
 
-from ghap_jax.reduce import ReduceConfig, ReduceInfo, reduce
+import numpy as np
+
+from ghap_jax.driver import ReduceInfo, kd_partition, reduce
+from ghap_jax.plan import ReduceConfig
 from ghap_jax.scene import Scene
 
 
@@ -66,15 +70,20 @@ def lod_levels(scene: Scene, config: LodConfig = LodConfig()) -> list[LodLevel]:
       One `LodLevel` per fraction; level i holds floor(fractions[i] * n) Gaussians.
     """
     levels: list[LodLevel] = []
-    previous = scene
+    previous, shared = scene, None
+    if config.source == "full" and any(level_count(scene.count, f) < scene.count
+                                       for f in config.fractions):
+        part = config.reduce.partition
+        shared = kd_partition(np.asarray(scene.means), part.resolve_depth(scene.count),
+                              part.axis)
     for fraction in config.fractions:
         count = level_count(scene.count, fraction)
         source = scene if config.source == "full" else previous
         t0 = time.perf_counter()
         if count >= source.count:
             reduced, info = source, None
-        else:
-            reduced, info = reduce(source, count=count, config=config.reduce)
+        else:  # a chain's levels are new scenes: each gets its own partition
+            reduced, info = reduce(source, count=count, config=config.reduce, blocks=shared)
         levels.append(LodLevel(reduced, fraction, info, time.perf_counter() - t0))
         previous = reduced
     return levels

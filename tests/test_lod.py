@@ -100,17 +100,22 @@ def test_lod_levels_counts_and_sources(monkeypatch):
 
     calls = []
 
-    def fake_reduce(scene, *, count, config):  # the first `count` Gaussians, recorded
-        calls.append((scene.count, count))
+    def fake_reduce(scene, *, count, config, blocks):  # the first `count`, recorded
+        calls.append((scene.count, count, blocks))
         return take(scene, np.arange(count)), "info"
 
     monkeypatch.setattr(lod, "reduce", fake_reduce)
     scene = _subset(load(SH3), 1200, seed=2)
     full = lod_levels(scene, LodConfig((1.0, 0.5, 0.25), "full"))
-    assert calls == [(1200, 600), (1200, 300)]
+    assert [c[:2] for c in calls] == [(1200, 600), (1200, 300)]
+    shared = calls[0][2]  # one KD partition of the full scene, passed to every level
+    assert shared is not None and calls[1][2] is shared
+    covered = np.sort(np.asarray(shared.index)[np.asarray(shared.mask)])
+    np.testing.assert_array_equal(covered, np.arange(1200))
     calls.clear()
     chain = lod_levels(scene, LodConfig((0.9, 0.5, 0.25), "chain"))
-    assert calls == [(1200, 1080), (1080, 600), (600, 300)]
+    assert [c[:2] for c in calls] == [(1200, 1080), (1080, 600), (600, 300)]
+    assert all(c[2] is None for c in calls)
     assert [lv.scene.count for lv in full] == [1200, 600, 300]
     assert [lv.scene.count for lv in chain] == [1080, 600, 300]
     assert full[0].scene is scene and full[0].info is None and full[1].info == "info"

@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     """Build, write and report the chain; returns the exit code."""
     from ghap_jax.io.lod import LOD_META, write_lod
     from ghap_jax.lod import LodConfig, lod_levels, lod_report
-    from ghap_jax.reduce import ReduceConfig
+    from ghap_jax.plan import ReduceConfig
 
     outdir = Path(args.outdir)
     if outdir.exists() and (not outdir.is_dir() or any(outdir.iterdir())):
