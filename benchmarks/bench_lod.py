@@ -66,8 +66,12 @@ def main() -> int:
     assert [s.count for s in st_levels] == counts, [s.count for s in st_levels]
     result["methods"]["splat-transform-d-chain"] = {
         "seconds": round(seconds, 2), "levels": lod_report(full, st_levels, views=args.views)}
-    out = args.out or ROOT / "benchmarks" / f"lod_{args.scene}.json"
-    out.write_text(json.dumps(result, indent=1))
+    return save(result, args.out or ROOT / "benchmarks" / f"lod_{args.scene}.json")
+
+
+def save(result: dict, path: Path) -> int:
+    """Write the result as JSON and print it; the exit code 0."""
+    path.write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1))
     return 0
 

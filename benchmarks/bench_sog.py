@@ -12,7 +12,6 @@ time and PSNR of ours and splat-transform's (its SH k-means is what users call s
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
 BIKER = DATA / "3dgs_playcanvas_biker" / "biker_decoded_inria_sh0.ply"
@@ -139,10 +139,9 @@ def main() -> int:
         result = {"load_before": open("/proc/loadavg").read().split()[:3], "views": args.views,
                   "sizes": SIZES, args.part: rows(Path(tmp), args.views),
                   "load_after": open("/proc/loadavg").read().split()[:3]}
-    out = args.out or ROOT / "benchmarks" / f"sog_{args.part}.json"
-    out.write_text(json.dumps(result, indent=1))
-    print(json.dumps(result, indent=1))
-    return 0
+    from bench_lod import save
+
+    return save(result, args.out or ROOT / "benchmarks" / f"sog_{args.part}.json")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,6 @@ the written lod-meta.json independently and decoding every chunk."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -33,7 +33,8 @@ def _sizes(text: str) -> tuple[int, ...]:
     except ValueError:
         values = ()
     if any(v < 16 for v in values):
-        raise argparse.ArgumentTypeError(f"expected image sizes >= 16 such as 256,512, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected image sizes >= 16 such as 256,512, got {text!r}")
     return values
 
 
