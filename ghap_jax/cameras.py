@@ -6,7 +6,8 @@ focal lengths `fx`, `fy` and principal point `cx`, `cy` in pixels; pixel (i, j) 
 at (i + 0.5, j + 0.5). `width` and `height` are static (part of the pytree structure), so a
 change of resolution recompiles and a change of pose does not.
 
-This module imports nothing from ghap_jax.
+This module imports from ghap_jax only the atomic-write helper of `ghap_jax.io` (at call
+time, in the `save_*` functions).
 """
 
 from __future__ import annotations
@@ -205,7 +206,7 @@ def save_inria_cameras(path: str | Path, cameras: CameraSet | Sequence[Camera],
         if abs(float(cam.cx) - cam.width / 2) > 1e-6 or abs(float(cam.cy) - cam.height / 2) > 1e-6:
             entry["cx"], entry["cy"] = float(cam.cx), float(cam.cy)
         out.append(entry)
-    Path(path).write_text(json.dumps(out, indent=1))
+    _write_atomic(Path(path), json.dumps(out, indent=1).encode())
 
 
 # --------------------------------------------------------------------------- NeRF transforms.json
@@ -426,9 +427,10 @@ def save_colmap_text(folder: str | Path, cameras: CameraSet) -> None:
         img_lines.append(f"{i} {' '.join(repr(float(v)) for v in q)} "
                          f"{' '.join(repr(float(v)) for v in t)} {i} {name}.png")
         img_lines.append("")
-    (folder / "cameras.txt").write_text("# Camera list\n" + "\n".join(cam_lines) + "\n")
-    (folder / "images.txt").write_text("# Image list\n" + "\n".join(img_lines) + "\n")
-    (folder / "points3D.txt").write_text("# empty\n")
+    _write_atomic(folder / "cameras.txt",
+                  ("# Camera list\n" + "\n".join(cam_lines) + "\n").encode())
+    _write_atomic(folder / "images.txt", ("# Image list\n" + "\n".join(img_lines) + "\n").encode())
+    _write_atomic(folder / "points3D.txt", b"# empty\n")
 
 
 def save_colmap_binary(folder: str | Path, cameras: CameraSet) -> None:
@@ -443,9 +445,17 @@ def save_colmap_binary(folder: str | Path, cameras: CameraSet) -> None:
         q = _rotmat_to_qvec(np.asarray(cam.R))
         imgs += struct.pack("<i7di", i, *q, *np.asarray(cam.t, dtype=np.float64), i)
         imgs += (name + ".png").encode() + b"\x00" + struct.pack("<Q", 0)
-    (folder / "cameras.bin").write_bytes(bytes(cams))
-    (folder / "images.bin").write_bytes(bytes(imgs))
-    (folder / "points3D.bin").write_bytes(struct.pack("<Q", 0))
+    _write_atomic(folder / "cameras.bin", bytes(cams))
+    _write_atomic(folder / "images.bin", bytes(imgs))
+    _write_atomic(folder / "points3D.bin", struct.pack("<Q", 0))
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Each camera file is written atomically and durably (a model's three files are not
+    replaced together: a crash between them can leave an old and a new one side by side)."""
+    from ghap_jax.io._common import write_bytes_atomic
+
+    write_bytes_atomic(path, data)
 
 
 # --------------------------------------------------------------------------- auto-detection

@@ -7,8 +7,9 @@
 | .spz | Niantic versions 2-3 (gzip), 4 (zstd, optional `zstandard`) | version 3 |
 
 Every problem is raised as `SceneFormatError` whose message names the file and the
-problem on one line; nothing here prints or exits. Writes are atomic (temporary file in
-the destination folder, then rename), so a failed write leaves no partial file.
+problem on one line; nothing here prints or exits. Writes are atomic and durable (temporary file in
+the destination folder, fsync, rename, fsync of the folder: `atomic_output`), so a failed
+write leaves no partial file and a completed one survives a crash.
 """
 
 from __future__ import annotations

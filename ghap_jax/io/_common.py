@@ -131,9 +131,18 @@ def check_count(path: Path, count: int, bytes_each: int, available: int) -> None
 
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
+    """Yield a temporary path beside `path`; move it onto `path` only if the block succeeds.
+
+    The caller writes (and closes) the temporary file inside the block. On success its
+    data is flushed to disk (`os.fsync`) before the rename, and the folder after it, so on
+    POSIX systems a crash leaves either the old file or the complete new one, never a
+    truncated one. If the block raises, the temporary file is removed and `path` is
+    untouched. (Windows cannot fsync a folder; there the rename is atomic but its
+    durability is left to the file system.)
+    """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent or ".")
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=folder)
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -141,7 +150,25 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        _fsync_path(tmp_path)
         os.replace(tmp_path, path)
+        if os.name == "posix":
+            _fsync_path(folder)  # makes the rename itself durable
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def _fsync_path(path: Path) -> None:
+    """Flush a file's (or on POSIX a folder's) data and metadata to the storage device."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` atomically and durably (see `atomic_output`)."""
+    with atomic_output(path) as tmp:
+        tmp.write_bytes(data)
