@@ -35,6 +35,8 @@ Array = Any
 APPEARANCE = ("sh_dc", "sh_rest", "opacity_logits")
 GEOMETRY = ("means", "log_scales", "quats")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
+# 8192 x 8192: decoded as float32 RGBA that is 1 GiB, far above any training photo.
+MAX_IMAGE_PIXELS = 1 << 26
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,7 +159,8 @@ def _resize_exact(camera: Camera, width: int, height: int, factor: int) -> Camer
 def read_image(path: str | Path, background: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     """An image file as (H, W, 3) float32 RGB composited on `background`, and (H, W) alpha.
 
-    Images without alpha get alpha 1 everywhere.
+    Images without alpha get alpha 1 everywhere. The size in the file's header is checked
+    before the pixels are decoded: more than `MAX_IMAGE_PIXELS` is refused.
     """
     try:
         from PIL import Image
@@ -165,10 +168,16 @@ def read_image(path: str | Path, background: Sequence[float]) -> tuple[np.ndarra
         raise CameraFormatError("reading images needs pillow (pip install pillow)") from None
     try:
         with Image.open(path) as img:
+            if img.width * img.height > MAX_IMAGE_PIXELS:
+                raise CameraFormatError(
+                    f"{path}: image of {img.width} x {img.height} pixels exceeds the "
+                    f"{MAX_IMAGE_PIXELS:,}-pixel limit (corrupt header or decompression bomb)")
             img = img.convert("RGBA") if ("A" in img.getbands() or img.mode == "P") \
                 else img.convert("RGB")
             data = np.asarray(img, np.float32) / 255.0
-    except (OSError, ValueError) as exc:
+    except CameraFormatError:
+        raise
+    except (OSError, ValueError, Image.DecompressionBombError) as exc:
         raise CameraFormatError(f"{path}: cannot read the image ({exc})") from None
     if data.shape[-1] == 4:
         rgb, alpha = data[..., :3], data[..., 3]

@@ -108,20 +108,44 @@ def _has_lists(element: PlyElementInfo) -> bool:
     return any(p[0] == "list" for p in element.properties)
 
 
+def _min_row_bytes(path: Path, element: PlyElementInfo, ascii_format: bool) -> int:
+    """The fewest bytes one row of `element` can take in the file.
+
+    Binary: the scalar properties' sizes, plus each list's length field (an empty list).
+    ASCII: two characters per property (one digit and a separator; a list at least its
+    length "0" and a separator).
+    """
+    if ascii_format:
+        return 2 * len(element.properties)
+    total = 0
+    for prop in element.properties:
+        if prop[0] == "list":
+            if len(prop) < 4 or prop[1] not in _TYPE_CODES:
+                raise fail(path, f"malformed list property {' '.join(prop)!r} in element "
+                                 f"{element.name}")
+            total += np.dtype(_TYPE_CODES[prop[1]]).itemsize
+        else:
+            total += np.dtype(_type_code(path, element, prop)).itemsize
+    return total
+
+
 def _check_sizes(path: Path, header: PlyHeader) -> None:
-    """For binary files, refuse headers that promise more bytes than the file holds."""
-    if header.format == "ascii":
-        return
-    available = path.stat().st_size - header.data_offset
+    """Refuse headers that promise more rows than the file can hold, before any parse.
+
+    Binary rows without lists have an exact size; rows with lists, and ASCII rows, have
+    a lower bound (see `_min_row_bytes`), so a lying count cannot make the parser
+    allocate for rows that are not there.
+    """
+    ascii_format = header.format == "ascii"
+    # +1 for ASCII: the last row's newline may be missing at the end of the file.
+    available = path.stat().st_size - header.data_offset + int(ascii_format)
     for el in header.elements:
-        if _has_lists(el):
-            return  # variable-size rows: leave the check to the parser
-        row = _row_bytes(path, el)
+        row = _min_row_bytes(path, el, ascii_format)
         if el.name == "vertex":
             check_count(path, el.count, row, available)
         elif el.count * row > available:
-            raise fail(path, f"element {el.name} needs {el.count * row:,} bytes but only "
-                             f"{available:,} follow (truncated or lying header)")
+            raise fail(path, f"element {el.name} needs at least {el.count * row:,} bytes but "
+                             f"only {available:,} follow (truncated or lying header)")
         available -= el.count * row
 
 

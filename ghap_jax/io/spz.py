@@ -30,6 +30,10 @@ _SQRT1_2 = np.sqrt(0.5)
 # Sign of each real SH basis function (INRIA order, degrees 1-3) under y -> -y, z -> -z.
 _SH_FLIP = np.array([-1, -1, 1, -1, 1, 1, -1, 1, -1, 1, -1, -1, 1, -1, 1], np.float32)
 _FLIP = np.array([1.0, -1.0, -1.0], np.float32)
+# Compressed streams can beat 1 byte per Gaussian; a header's count must fit this ratio
+# of the file's size before anything is inflated.
+_MAX_RATIO = 1000
+_CHUNK = 1 << 24  # inflate in 16 MiB steps
 
 
 def _flip_frame(means, quats, sh_rest):
@@ -106,28 +110,73 @@ def _decode_fields(path: Path, n: int, degree: int, fractional_bits: int, versio
                  sh_rest, {})
 
 
-def _gunzip(path: Path, raw: bytes) -> bytes:
-    """Decompress with a size cap, so a crafted stream cannot exhaust memory."""
-    cap = 200 * len(raw) + (1 << 24)
+def _gunzip_spz(path: Path, raw: bytes) -> tuple[tuple, bytes]:
+    """The header fields and the attribute bytes of a gzip spz (versions 2-3).
+
+    Inflates incrementally: the 16-byte header first, then at most the bytes its count and
+    SH degree need, so a stream that inflates far beyond its header (a "zip bomb") costs
+    no more memory than a valid file of that header; one byte more is refused.
+    """
+    stream = zlib.decompressobj(wbits=31)
     try:
-        stream = zlib.decompressobj(wbits=31)
-        data = stream.decompress(raw, cap)
+        head = stream.decompress(raw, 16)
+        head += _inflate_more(stream, 16 - len(head))
     except zlib.error as err:
         raise fail(path, f"corrupt gzip stream ({err})") from None
-    if stream.unconsumed_tail:
-        raise fail(path, f"gzip stream expands beyond {cap:,} bytes (not a plausible spz)")
-    if not stream.eof:
-        raise fail(path, "gzip stream is truncated")
-    return data
+    if len(head) < 16:
+        raise fail(path, "spz header is truncated" if stream.eof else "gzip stream is truncated")
+    header = struct.unpack("<IIIBBBB", head)
+    magic, version, n, degree = header[:4]
+    if magic != MAGIC:
+        raise fail(path, "not an spz file (bad magic)")
+    # Before inflating: the count must fit a generous compression ratio of the file.
+    need = n * _check_header(path, version, n, degree, _MAX_RATIO * len(raw))
+    body, have = bytearray(need), 0
+    try:
+        while have < need:
+            piece = _inflate_more(stream, min(need - have, _CHUNK))
+            if not piece:
+                break
+            body[have:have + len(piece)] = piece
+            have += len(piece)
+        extra = _inflate_more(stream, 1)
+    except zlib.error as err:
+        raise fail(path, f"corrupt gzip stream ({err})") from None
+    if have < need:
+        raise fail(path, f"spz data hold {have:,} bytes but the header's {n:,} Gaussians "
+                         f"need {need:,} (truncated)")
+    if extra:
+        raise fail(path, f"gzip stream holds more data than the header's {n:,} Gaussians "
+                         "need (lying header)")
+    return header, bytes(body)
 
 
-def _check_header(path: Path, version: int, n: int, degree: int, payload: int) -> None:
+def _inflate_more(stream, limit: int) -> bytes:
+    """Up to `limit` more bytes from a zlib decompressobj fed its whole input already."""
+    out = b""
+    while len(out) < limit and not stream.eof:
+        piece = stream.decompress(stream.unconsumed_tail, limit - len(out))
+        if not piece:
+            break  # input exhausted before the end of the stream
+        out += piece
+    return out
+
+
+def _check_header(path: Path, version: int, n: int, degree: int, payload: int) -> int:
+    """Refuse an unsupported or implausible header; returns the bytes per Gaussian."""
     if version not in (2, 3, 4):
         raise fail(path, f"spz version {version} is not supported (2, 3 or 4)")
     if degree > 3:
         raise fail(path, f"spz SH degree {degree} is not 0-3")
-    per_point = 9 + 1 + 3 + 3 + (3 if version == 2 else 4) + 3 * sh_rest_count(degree)
+    per_point = sum(_field_sizes(version, degree))
     check_count(path, n, per_point, payload)
+    return per_point
+
+
+def _field_sizes(version: int, degree: int) -> tuple[int, ...]:
+    """Bytes per Gaussian of each attribute: positions, alphas, colours, scales, rotations,
+    SH."""
+    return 9, 1, 3, 3, (3 if version == 2 else 4), 3 * sh_rest_count(degree)
 
 
 def decode_spz(path: str | os.PathLike) -> Scene:
@@ -140,24 +189,16 @@ def decode_spz(path: str | os.PathLike) -> Scene:
     path = Path(path)
     raw = path.read_bytes()
     if raw[:2] == b"\x1f\x8b":
-        data = _gunzip(path, raw)
-        if len(data) < 16:
-            raise fail(path, "spz header is truncated")
-        magic, version, n, degree, bits, _flags, _ = struct.unpack("<IIIBBBB", data[:16])
-        if magic != MAGIC:
-            raise fail(path, "not an spz file (bad magic)")
-        _check_header(path, version, n, degree, len(data) - 16)
-        body, offsets, fields = data[16:], 0, []
-        rot = 3 if version == 2 else 4
-        for size in (9 * n, n, 3 * n, 3 * n, rot * n, 3 * sh_rest_count(degree) * n):
-            fields.append(body[offsets:offsets + size])
-            offsets += size
+        (_magic, version, n, degree, bits, _flags, _), body = _gunzip_spz(path, raw)
+        offsets, fields = 0, []
+        for size in _field_sizes(version, degree):
+            fields.append(body[offsets:offsets + size * n])
+            offsets += size * n
         return _decode_fields(path, n, degree, bits, version, fields)
     if len(raw) < 32 or struct.unpack("<I", raw[:4])[0] != MAGIC:
         raise fail(path, "not an spz file (neither gzip nor NGSP magic)")
     magic, version, n, degree, bits, _flags, streams, toc = struct.unpack("<IIIBBBBI", raw[:20])
-    # Compressed streams can beat 1 byte per splat; bound the count by a generous ratio.
-    _check_header(path, version, n, degree, 1000 * len(raw))
+    _check_header(path, version, n, degree, _MAX_RATIO * len(raw))
     if version != 4 or not 5 <= streams <= 6 or toc + 16 * streams > len(raw):
         raise fail(path, f"malformed spz v{version} header ({streams} streams at {toc})")
     try:
@@ -167,12 +208,13 @@ def decode_spz(path: str | os.PathLike) -> Scene:
                          "(pip install 'ghap_jax[spz]')") from None
     sizes = struct.unpack(f"<{2 * streams}Q", raw[toc:toc + 16 * streams])
     offset, fields = toc + 16 * streams, []
-    for packed, unpacked in zip(sizes[0::2], sizes[1::2]):
+    for packed, want in zip(sizes[0::2], (size * n for size in _field_sizes(4, degree))):
         if offset + packed > len(raw):
             raise fail(path, "spz stream runs past the end of the file (truncated)")
         try:
-            fields.append(zstandard.ZstdDecompressor().decompress(
-                raw[offset:offset + packed], max_output_size=unpacked))
+            # A bounded read: a frame's own content size is not trusted for allocation.
+            reader = zstandard.ZstdDecompressor().stream_reader(raw[offset:offset + packed])
+            fields.append(reader.read(want))
         except zstandard.ZstdError as err:
             raise fail(path, f"corrupt zstd stream ({err})") from None
         offset += packed
