@@ -14,7 +14,7 @@ import pytest
 from ghap_jax import cameras as C
 from ghap_jax.io import write_scene
 from ghap_jax.io._common import atomic_output
-from ghap_jax.io.images import encode_png, write_npy, write_png
+from ghap_jax.io.png import png_bytes, write_npy, write_png
 from ghap_jax.scene import Scene
 
 
@@ -119,7 +119,7 @@ def test_png_decodes_to_the_image(tmp_path):
     """Independent decoder: zlib-inflate the IDAT and strip the per-row filter bytes."""
     rng = np.random.default_rng(1)
     image = rng.uniform(0, 1, (7, 9, 3))
-    data = encode_png(image)
+    data = png_bytes(image)
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = struct.unpack(">II", data[16:24])
     idat_len = struct.unpack(">I", data[33:37])[0]
@@ -128,4 +128,4 @@ def test_png_decodes_to_the_image(tmp_path):
     assert (width, height) == (9, 7) and not rows[:, 0].any()
     np.testing.assert_array_equal(rows[:, 1:].reshape(7, 9, 3), np.round(image * 255))
     with pytest.raises(ValueError, match="H, W, 3"):
-        encode_png(np.zeros((4, 4)))
+        png_bytes(np.zeros((4, 4)))

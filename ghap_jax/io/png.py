@@ -1,7 +1,6 @@
-"""Rendered images out: 8-bit RGB PNG and float32 .npy, written atomically and durably.
+"""Rendered images out: 8-bit RGB PNG (zlib only) and float .npy, atomically and durably.
 
-The PNG encoder needs only zlib (no Pillow), so the render command and the HTML report
-produce the same bytes for the same image.
+The render and demo commands write these files; the HTML report inlines `png_bytes`.
 """
 
 from __future__ import annotations
@@ -16,11 +15,11 @@ import numpy as np
 from ghap_jax.io._common import write_bytes_atomic
 
 
-def encode_png(image: np.ndarray) -> bytes:
+def png_bytes(image: np.ndarray) -> bytes:
     """An (H, W, 3) float image in [0, 1] (clipped) as 8-bit RGB PNG bytes."""
     img = np.clip(np.rint(np.asarray(image, np.float64) * 255.0), 0, 255).astype(np.uint8)
     if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 1 or img.shape[1] < 1:
-        raise ValueError(f"encode_png expects an (H, W, 3) image, got shape {img.shape}")
+        raise ValueError(f"png_bytes expects an (H, W, 3) image, got shape {img.shape}")
     h, w = img.shape[:2]
     raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))  # filter 0 on every row
 
@@ -34,7 +33,7 @@ def encode_png(image: np.ndarray) -> bytes:
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     """Write an (H, W, 3) float image in [0, 1] as an 8-bit RGB PNG, atomically."""
-    write_bytes_atomic(path, encode_png(image))
+    write_bytes_atomic(path, png_bytes(image))
 
 
 def write_npy(path: str | os.PathLike, array: np.ndarray) -> None:
