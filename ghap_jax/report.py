@@ -332,23 +332,30 @@ def report_html(report: Report) -> str:
     return "\n".join(parts) + "\n"
 
 
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """An HTML table; the first column (a name) left-aligned, the numbers right-aligned.
+    Cells are HTML already (escape names before passing them)."""
+    head = "".join(f"<th{' class=l' if i == 0 else ''}>{h}</th>" for i, h in enumerate(header))
+    body = ["<tr>" + "".join(f"<td class='l'>{c}</td>" if i == 0 else f"<td>{c}</td>"
+                             for i, c in enumerate(row)) + "</tr>" for row in rows]
+    return "\n".join([f"<table><tr>{head}</tr>", *body]) + "</table>"
+
+
+def _scores(item: SceneResult | ViewResult) -> list[str]:
+    """PSNR, SSIM, LPIPS cells of a view or (means) of a scene."""
+    get = item.mean if isinstance(item, SceneResult) else lambda name: getattr(item, name)
+    return [_fmt(get("psnr"), 2), _fmt(get("ssim"), 4), _fmt(get("lpips"), 4)]
+
+
 def _summary_table(report: Report) -> str:
-    rows = ["<table><tr><th class='l'>file</th><th>Gaussians</th><th>MiB</th>"
-            "<th>mean PSNR (dB)</th><th>mean SSIM</th><th>mean LPIPS</th></tr>"]
-    for s in report.scenes:
-        rows.append(f"<tr><td class='l'>{html.escape(s.path)}</td><td>{s.count:,}</td>"
-                    f"<td>{s.file_bytes / 2**20:.2f}</td><td>{_fmt(s.mean('psnr'), 2)}</td>"
-                    f"<td>{_fmt(s.mean('ssim'), 4)}</td><td>{_fmt(s.mean('lpips'), 4)}</td></tr>")
-    return "\n".join(rows) + "</table>"
+    return _table(["file", "Gaussians", "MiB", "mean PSNR (dB)", "mean SSIM", "mean LPIPS"],
+                  [[html.escape(s.path), f"{s.count:,}", f"{s.file_bytes / 2**20:.2f}",
+                    *_scores(s)] for s in report.scenes])
 
 
 def _view_table(scene: SceneResult) -> str:
-    rows = ["<table><tr><th class='l'>view</th><th>PSNR (dB)</th><th>SSIM</th>"
-            "<th>LPIPS</th></tr>"]
-    for v in scene.views:
-        rows.append(f"<tr><td class='l'>{html.escape(v.name)}</td><td>{_fmt(v.psnr, 2)}</td>"
-                    f"<td>{_fmt(v.ssim, 4)}</td><td>{_fmt(v.lpips, 4)}</td></tr>")
-    return "\n".join(rows) + "</table>"
+    return _table(["view", "PSNR (dB)", "SSIM", "LPIPS"],
+                  [[html.escape(v.name), *_scores(v)] for v in scene.views])
 
 
 def _settings_section(report: Report) -> str:

@@ -129,3 +129,18 @@ def test_png_decodes_to_the_image(tmp_path):
     np.testing.assert_array_equal(rows[:, 1:].reshape(7, 9, 3), np.round(image * 255))
     with pytest.raises(ValueError, match="H, W, 3"):
         png_bytes(np.zeros((4, 4)))
+
+
+def test_render_command_outputs_are_durable(tmp_path, fsyncs):
+    """`ghap-jax render --save-float` writes its PNG and NPY through the atomic helper."""
+    from ghap_jax.cli import main
+
+    scene_path = tmp_path / "s.ply"
+    write_scene(_tiny_scene(), scene_path)
+    out = tmp_path / "renders"
+    assert main(["render", str(scene_path), "--orbit", "1", "--width", "16", "--out", str(out),
+                 "--save-float"]) == 0
+    outputs = sorted(out.iterdir())
+    assert [p.suffix for p in outputs] == [".npy", ".png"]
+    _check_durable(fsyncs, outputs)
+    np.testing.assert_array_equal(np.load(outputs[0]).shape, (16, 16, 3))
