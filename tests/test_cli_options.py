@@ -9,7 +9,7 @@ import pytest
 from ghap_jax.baselines import BaselineConfig
 from ghap_jax.cli import build_parser, options
 from ghap_jax.cli._common import UsageError, positive_int
-from ghap_jax.reduce import ReduceConfig
+from ghap_jax.plan import ReduceConfig
 
 
 def _leaves(config, prefix: str = "") -> dict:

@@ -24,7 +24,8 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Build, reduce (timing a compiled second run), write, render."""
     from ghap_jax.demo import procedural_scene
-    from ghap_jax.reduce import ReduceConfig, reduce
+    from ghap_jax.driver import reduce
+    from ghap_jax.plan import ReduceConfig
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -165,7 +165,7 @@ def reduce_config(args: argparse.Namespace):
     a `BaselineConfig` for a baseline. Raises `UsageError` for an option the method does
     not use, or a value the config refuses."""
     from ghap_jax.baselines import BaselineConfig
-    from ghap_jax.reduce import ReduceConfig
+    from ghap_jax.plan import ReduceConfig
 
     _refuse_inapplicable(args)
     if args.method == "ghap":

@@ -46,7 +46,8 @@ def reduce_scene(args: argparse.Namespace, scene, inp: Path, config):
     the scene cannot meet is a `UsageError` naming `inp`.
     """
     from ghap_jax.baselines import BaselineConfig, prune
-    from ghap_jax.reduce import reduce, target_count
+    from ghap_jax.driver import reduce
+    from ghap_jax.plan import target_count
 
     method, unit = (prune, "view") if isinstance(config, BaselineConfig) else (reduce, "block")
     with refusals(inp), progress_bar(unit) as progress:
@@ -54,25 +55,14 @@ def reduce_scene(args: argparse.Namespace, scene, inp: Path, config):
         return method(scene, config=config, progress=progress, count=count)
 
 
-def _streaming(args: argparse.Namespace, inp: Path, out: Path, config) -> bool:
-    """--stream, --no-stream, or by default `stream.should_stream` (GHAP only)."""
-    from ghap_jax.baselines import BaselineConfig
-    from ghap_jax.stream import should_stream
-
-    if isinstance(config, BaselineConfig):
-        if args.stream:
-            raise UsageError(f"--stream applies to --method ghap only, not {args.method}")
-        return False
-    return args.stream if args.stream is not None else should_stream(inp, out)
-
-
-def _reduce_streamed(args: argparse.Namespace, inp: Path, out: Path, config):
-    """`ghap_jax.stream.reduce_file` with a progress bar: (info, streamed, read s, write s)."""
-    from ghap_jax.stream import reduce_file
+def _reduce_ghap(args: argparse.Namespace, inp: Path, out: Path, config):
+    """`ghap_jax.driver.reduce_path` with a progress bar: (info, streamed, read s, write s)."""
+    from ghap_jax.driver import reduce_path
 
     with refusals(inp, output=out), progress_bar("block") as progress:
-        result = reduce_file(inp, out, ratio=args.ratio, count=args.count, config=config,
-                             on_invalid=args.on_invalid, progress=progress)
+        result = reduce_path(inp, out, ratio=args.ratio, count=args.count, config=config,
+                             stream=args.stream, on_invalid=args.on_invalid,
+                             progress=progress)
     report_dropped(inp, result.dropped)
     info = result.reduce
     seconds = {k: v for k, v in info.seconds.items() if k not in ("read", "write")}
@@ -80,23 +70,30 @@ def _reduce_streamed(args: argparse.Namespace, inp: Path, out: Path, config):
             info.seconds["write"])
 
 
+def _reduce_baseline(args: argparse.Namespace, inp: Path, out: Path, config):
+    """A baseline in memory: (info, streamed (False), read s, write s)."""
+    if args.stream:
+        raise UsageError(f"--stream applies to --method ghap only, not {args.method}")
+    t0 = time.perf_counter()
+    scene = read_scene(args.input, args.on_invalid)
+    t_read = time.perf_counter() - t0
+    reduced, info = reduce_scene(args, scene, inp, config)
+    t1 = time.perf_counter()
+    write_scene(reduced, out)
+    return info, False, t_read, time.perf_counter() - t1
+
+
 def run(args: argparse.Namespace) -> int:
     """Reduce, write the output atomically, print the report."""
+    from ghap_jax.baselines import BaselineConfig
+
     inp, out = Path(args.input), Path(args.output)
     options.check_amount(args)
     check_output(inp, out, args.force)
     config = options.reduce_config(args)
     t0 = time.perf_counter()
-    streamed = None
-    if _streaming(args, inp, out, config):
-        info, streamed, t_read, t_write = _reduce_streamed(args, inp, out, config)
-    else:
-        scene = read_scene(args.input, args.on_invalid)
-        t_read = time.perf_counter() - t0
-        reduced, info = reduce_scene(args, scene, inp, config)
-        t1 = time.perf_counter()
-        write_scene(reduced, out)
-        t_write = time.perf_counter() - t1
+    reducer = _reduce_baseline if isinstance(config, BaselineConfig) else _reduce_ghap
+    info, streamed, t_read, t_write = reducer(args, inp, out, config)
     fields, words = method_report(info, config)
     report = {
         "input": str(inp), "output": str(out),
@@ -106,10 +103,10 @@ def run(args: argparse.Namespace) -> int:
         "read_seconds": round(t_read, 4), "write_seconds": round(t_write, 4),
         "streamed": bool(streamed), **fields,
     }
-    if streamed is not None and not streamed:
-        words += "; read into memory: streaming needs a binary .ply in and out"
-    elif streamed:
+    if streamed:
         words += "; streamed from the file"
+    elif args.stream:
+        words += "; read into memory: streaming needs a binary .ply in and out"
     if args.json:
         print_json(report)
     else:
