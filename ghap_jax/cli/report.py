@@ -72,8 +72,8 @@ def run(args: argparse.Namespace) -> int:
     reference, smalls, out = _paths(args)
     from ghap_jax.report import ReportConfig, build_report, default_rigs, write_report
 
-    config = ReportConfig(rigs=default_rigs(args.views, args.width), background=args.background, heat_max=args.heat_max,
-                          lpips=not args.no_lpips)
+    config = ReportConfig(rigs=default_rigs(args.views, args.width), background=args.background,
+                          heat_max=args.heat_max, lpips=not args.no_lpips)
     report = build_report(smalls, reference, config)
     write_report(report, out)
     for scene in report.scenes:
