@@ -91,7 +91,7 @@ def _render(args: argparse.Namespace) -> int:
 
     from ghap_jax import splat
     from ghap_jax.io import read_scene
-    from ghap_jax.io.png import write_png
+    from ghap_jax.io.png import write_npy, write_png
 
     background = _check(args)
     scene = read_scene(args.scene)
@@ -115,7 +115,7 @@ def _render(args: argparse.Namespace) -> int:
         image = np.asarray(result.image, np.float32)
         write_png(out / f"{stem}.png", image)
         if args.save_float:
-            np.save(out / f"{stem}.npy", image)
+            write_npy(out / f"{stem}.npy", image)
     return EXIT_OK
 
 

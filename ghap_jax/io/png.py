@@ -1,19 +1,27 @@
-"""8-bit RGB PNG writing with zlib only (renders and demo images)."""
+"""Rendered images out: 8-bit RGB PNG (zlib only) and float .npy, atomically and durably.
+
+The render and demo commands write these files; the HTML report inlines `png_bytes`.
+"""
 
 from __future__ import annotations
 
+import io
+import os
 import struct
 import zlib
-from pathlib import Path
 
 import numpy as np
 
+from ghap_jax.io._common import write_bytes_atomic
+
 
 def png_bytes(image: np.ndarray) -> bytes:
-    """The PNG file of an (H, W, 3) float image in [0, 1] (clipped), 8 bits per channel."""
+    """An (H, W, 3) float image in [0, 1] (clipped) as 8-bit RGB PNG bytes."""
     img = np.clip(np.rint(np.asarray(image, np.float64) * 255.0), 0, 255).astype(np.uint8)
+    if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ValueError(f"png_bytes expects an (H, W, 3) image, got shape {img.shape}")
     h, w = img.shape[:2]
-    raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))  # filter type 0 per row
+    raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))  # filter 0 on every row
 
     def chunk(tag: bytes, data: bytes) -> bytes:
         return (struct.pack(">I", len(data)) + tag + data
@@ -23,6 +31,13 @@ def png_bytes(image: np.ndarray) -> bytes:
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
 
 
-def write_png(path: str | Path, image: np.ndarray) -> None:
-    """Write an (H, W, 3) float image in [0, 1] (clipped) as an 8-bit RGB PNG."""
-    Path(path).write_bytes(png_bytes(image))
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write an (H, W, 3) float image in [0, 1] as an 8-bit RGB PNG, atomically."""
+    write_bytes_atomic(path, png_bytes(image))
+
+
+def write_npy(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write an array as a NumPy .npy file, atomically."""
+    buffer = io.BytesIO()
+    np.save(buffer, np.asarray(array), allow_pickle=False)
+    write_bytes_atomic(path, buffer.getvalue())
