@@ -117,15 +117,18 @@ def _partition(means, depth: int, axis: str, presorted) -> partition.Blocks:
 def kd_partition(means: np.ndarray, depth: int, axis: str) -> partition.Blocks:
     """The KD `Blocks` of (n, 3) host means, as host arrays, built as `reduce` builds them.
 
-    On CPU the per-axis sorts are done with NumPy (XLA's CPU sort is slow; the order is
-    the same for distinct keys). From STEPWISE_PARTITION_MIN points on, the levels are
-    split one jitted call at a time (`partition.kd_blocks_stepwise`: the same blocks, a
-    fifth of the peak memory); below it, by the single jitted `kd_blocks`.
+    On CPU the tree is built on the host with NumPy (`partition.kd_blocks_host`: the same
+    blocks, nothing to compile, and faster than the compiled build's run alone; see
+    notes/solver.md). Elsewhere the per-axis sorts run on the device; from
+    STEPWISE_PARTITION_MIN points on, the levels are split one jitted call at a time
+    (`partition.kd_blocks_stepwise`: the same blocks, a fifth of the peak memory); below
+    it, by the single jitted `kd_blocks`.
     """
-    presorted = (partition.axis_orders(means) if jax.default_backend() == "cpu" else None)
+    if jax.default_backend() == "cpu":
+        return partition.kd_blocks_host(means, depth, axis)
     build = partition.kd_blocks_stepwise if means.shape[0] >= STEPWISE_PARTITION_MIN \
         else _partition
-    blocks = build(means, depth, axis, presorted)
+    blocks = build(means, depth, axis, None)
     return partition.Blocks(np.asarray(blocks.index), np.asarray(blocks.mask))
 
 
