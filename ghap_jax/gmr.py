@@ -129,10 +129,10 @@ class BlockResult(NamedTuple):
     history: jax.Array
 
 
-# Covariances travel as 6-vectors [xx, yy, zz, xy, xz, yz]. Costs and barycentres are
-# written as short unrolled loops over these few features: XLA:CPU fuses them into one
-# elementwise pass over the (s, m) pairs, 10-20x faster than small batched matmuls,
-# Cholesky or LAPACK calls under vmap.
+# Covariances travel as 6-vectors [xx, yy, zz, xy, xz, yz]. Per-pair formulas are written
+# as short unrolled loops over these few features (XLA:CPU fuses them into one elementwise
+# pass, far faster than batched Cholesky or LAPACK calls under vmap); the assignment's
+# (s, m) table is one small product of precomputed features (`cost_from_features`).
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 _OFF_DIAGONAL = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)  # multiplicity of each entry in a 3x3 sum
 
@@ -488,6 +488,11 @@ def _rows(frame: BlockFrame, config: GMRConfig) -> Features | None:
     return gaussian_features(frame.x, frame.covs6, config.cost)
 
 
+def _within_tolerance(reference: jax.Array, objective: jax.Array,
+                      config: GMRConfig) -> jax.Array:
+    return jnp.abs(reference - objective) <= jnp.maximum(config.atol, config.rtol * reference)
+
+
 def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
             max_iters: int | None = None) -> LoopState:
     """Run assignment/update rounds until converged or `max_iters` rounds in all.
@@ -511,12 +516,10 @@ def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
         new_means, new_covs, moved = _reseed(new_means, new_covs, empty, served, frame.w,
                                              frame.x, frame.covs6)
         started = jnp.isfinite(st.previous)
-        done = started & (jnp.abs(st.previous - objective) <= jnp.maximum(
-            config.atol, config.rtol * st.previous))
+        done = started & _within_tolerance(st.previous, objective, config)
         if config.stop_on_cycle:
-            before = st.history[jnp.maximum(st.iterations - 2, 0)]
-            done = done | ((st.iterations >= 2) & (jnp.abs(before - objective) <= jnp.maximum(
-                config.atol, config.rtol * before)))
+            two_back = st.history[jnp.maximum(st.iterations - 2, 0)]
+            done = done | ((st.iterations >= 2) & _within_tolerance(two_back, objective, config))
         history = st.history.at[st.iterations].set(objective)
         if config.stop_on_rise:
             # Back to the components that gave `previous`: the best state of a run that
