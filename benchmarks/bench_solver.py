@@ -23,19 +23,19 @@ SCENES = {"biker": "3dgs_playcanvas_biker/biker_decoded_inria_sh0.ply",
           "donut": "3dgs_v3dg_donut/fused.ply", "sh3": "3dgs_small_sh3_9k/point_cloud.ply",
           "biker1.5m": None}
 # "main" is the solver as it was before this study; every other variant changes it.
-MAIN = dict(stop_on_cycle=False, cost_form="direct")
+MAIN = dict(rtol=1e-4, stop_on_cycle=False, cost_form="direct")
 VARIANTS = {
     "main": MAIN,
     "main,features": dict(MAIN, cost_form="features"),
-    "cycle": {},
+    "cycle": dict(rtol=1e-4),
     "cycle,rtol1e-3": dict(rtol=1e-3),
-    "cycle,rtol3e-3": dict(rtol=3e-3),
+    "cycle,rtol3e-3": dict(rtol=3e-3),  # the default
     "cycle,rtol1e-2": dict(rtol=1e-2),
-    "rise": dict(stop_on_rise=True),
+    "rise": dict(stop_on_rise=True, rtol=1e-4),
     "rise,rtol1e-2": dict(stop_on_rise=True, rtol=1e-2),
-    "kmeans++": dict(init="kmeans++"),
+    "kmeans++": dict(init="kmeans++", rtol=1e-4),
     "kmeans++,rtol1e-2": dict(init="kmeans++", rtol=1e-2),
-    "farthest": dict(init="farthest"),
+    "farthest": dict(init="farthest", rtol=1e-4),
     "farthest,rtol1e-2": dict(init="farthest", rtol=1e-2),
 }
 
