@@ -1,0 +1,201 @@
+"""Posed photographs for training: train/test views, SfM points, initial Gaussians.
+
+`load_dataset(path)` reads a NeRF-synthetic folder (transforms_train.json and
+transforms_test.json), an instant-ngp folder (transforms.json), an INRIA folder
+(cameras.json + images/) or a COLMAP folder (sparse/0 + images/). Formats without a test split
+hold out every `holdout_every`-th view (the 3DGS evaluation convention, 8). COLMAP
+points3D.txt/.bin become the SfM points. Lens distortion (instant-ngp k1, k2, p1, p2; COLMAP
+radial models) is ignored: images are used as they are with a pinhole model.
+
+`initial_scene` makes the starting Gaussians: the SfM points where they exist, otherwise
+points drawn at random inside the cameras' common view volume (`random_view_points`).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ghap_jax.cameras import Camera, CameraFormatError
+from ghap_jax.refine import Views, load_image_views
+from ghap_jax.scene import SH_C0, Scene, sh_rest_count
+
+
+class Dataset(NamedTuple):
+    """Training and test views of one capture.
+
+    Attributes:
+      train: the training views.
+      test: held-out views (may be empty).
+      points: (p, 3) SfM points, or None.
+      colors: (p, 3) their RGB in [0, 1], or None.
+    """
+
+    train: Views
+    test: Views
+    points: np.ndarray | None = None
+    colors: np.ndarray | None = None
+
+
+def _split(views: Views, keep: Sequence[int]) -> Views:
+    keep = list(keep)
+    return Views(views.images[keep], tuple(views.cameras[i] for i in keep),
+                 None if views.alphas is None else views.alphas[keep],
+                 tuple(views.names[i] for i in keep))
+
+
+def load_dataset(path: str | Path, *, downscale: int = 1,
+                 background: Sequence[float] = (0.0, 0.0, 0.0), holdout_every: int = 8,
+                 train_limit: int | None = None, test_limit: int | None = None) -> Dataset:
+    """Posed photographs of a capture (module docstring), downscaled on load.
+
+    Args:
+      path: the dataset folder (or a transforms json / cameras.json inside it).
+      downscale: integer area-average factor.
+      background: RGB composited under transparent pixels (NeRF-synthetic RGBA).
+      holdout_every: without a test split, every this-many-th view is held out (0: none).
+      train_limit, test_limit: keep at most this many views of each split.
+
+    Raises:
+      CameraFormatError: unreadable cameras, images or points.
+    """
+    path = Path(path)
+    root = path.parent if path.is_file() else path
+    load = lambda p, limit: load_image_views(p, background=background,  # noqa: E731
+                                             downscale=downscale, limit=limit)
+    if (root / "transforms_train.json").is_file():
+        train = load(root / "transforms_train.json", train_limit)
+        test_file = root / "transforms_test.json"
+        test = load(test_file, test_limit) if test_file.is_file() else _split(train, [])
+        return Dataset(train, test)
+    views = load(path, None)
+    test_ids = [i for i in range(len(views)) if holdout_every and i % holdout_every == 0]
+    train_ids = [i for i in range(len(views)) if i not in set(test_ids)]
+    points, colors = read_colmap_points(root)
+    return Dataset(_split(views, train_ids[:train_limit]), _split(views, test_ids[:test_limit]),
+                   points, colors)
+
+
+def read_colmap_points(folder: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(p, 3) positions and (p, 3) RGB in [0, 1] from COLMAP points3D.bin/.txt, or Nones."""
+    folder = Path(folder)
+    for cand in (folder / "sparse" / "0", folder / "sparse", folder):
+        binary, text = cand / "points3D.bin", cand / "points3D.txt"
+        try:
+            if binary.is_file():
+                return _points_bin(binary)
+            if text.is_file():
+                return _points_txt(text)
+        except (OSError, struct.error, ValueError, IndexError) as exc:
+            raise CameraFormatError(f"{cand}: malformed COLMAP points3D ({exc!r})") from None
+    return None, None
+
+
+def _points_txt(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    rows = [ln.split() for ln in path.read_text().splitlines()
+            if ln.strip() and not ln.startswith("#")]
+    xyz = np.array([[float(v) for v in r[1:4]] for r in rows], np.float32).reshape(-1, 3)
+    rgb = np.array([[float(v) for v in r[4:7]] for r in rows], np.float32).reshape(-1, 3)
+    return xyz, rgb / 255.0
+
+
+def _points_bin(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    data = path.read_bytes()
+    (count,), offset = struct.unpack_from("<Q", data, 0), 8
+    xyz, rgb = np.zeros((count, 3), np.float32), np.zeros((count, 3), np.float32)
+    for i in range(count):
+        _, x, y, z, r, g, b, _err = struct.unpack_from("<Q3d3Bd", data, offset)
+        offset += 43
+        (track,) = struct.unpack_from("<Q", data, offset)
+        offset += 8 + 8 * track
+        xyz[i], rgb[i] = (x, y, z), (r, g, b)
+    return xyz, rgb / 255.0
+
+
+def _in_view(points: np.ndarray, camera: Camera, near: float) -> np.ndarray:
+    """(p,) bool: in front of the near plane and inside the image."""
+    p = points @ np.asarray(camera.R, np.float64).T + np.asarray(camera.t, np.float64)
+    z = p[:, 2]
+    zs = np.where(z > near, z, 1.0)
+    u = float(camera.fx) * p[:, 0] / zs + float(camera.cx)
+    v = float(camera.fy) * p[:, 1] / zs + float(camera.cy)
+    return (z > near) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+
+
+def random_view_points(cameras: Sequence[Camera], count: int, seed: int, *,
+                       min_fraction: float = 0.5, near: float = 0.2) -> np.ndarray:
+    """(count, 3) points uniform along random camera rays, seen by >= `min_fraction` cameras.
+
+    Candidates are drawn as a random pixel of a random camera at a depth uniform in
+    (near, 2 d], d the median distance of the cameras from the point closest to all their
+    optical axes (where they look); those inside too few cameras' frusta are rejected.
+    """
+    rng = np.random.default_rng(seed)
+    cams = list(cameras)
+    centres = np.stack([np.asarray(c.centre, np.float64) for c in cams])
+    axes = np.stack([np.asarray(c.R, np.float64)[2] for c in cams])  # optical axes (world)
+    # least-squares point nearest to every optical axis: sum (I - a a^T)(x - c) = 0
+    proj = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]
+    focus = np.linalg.lstsq(proj.sum(0), np.einsum("kij,kj->i", proj, centres), rcond=None)[0]
+    far = 2.0 * float(np.median(np.linalg.norm(centres - focus, axis=1)))
+    kept: list[np.ndarray] = []
+    have, tries = 0, 0
+    while have < count and tries < 64:
+        tries += 1
+        m = max(4 * (count - have), 1024)
+        which = rng.integers(len(cams), size=m)
+        pts = np.zeros((m, 3))
+        for k, cam in enumerate(cams):
+            sel = which == k
+            if not sel.any():
+                continue
+            u = rng.uniform(0, cam.width, sel.sum())
+            v = rng.uniform(0, cam.height, sel.sum())
+            depth = rng.uniform(near, far, sel.sum())
+            local = np.stack([(u - float(cam.cx)) / float(cam.fx),
+                              (v - float(cam.cy)) / float(cam.fy), np.ones_like(u)], 1)
+            pts[sel] = centres[k] + (local * depth[:, None]) @ np.asarray(cam.R, np.float64)
+        seen = np.mean([_in_view(pts, cam, near) for cam in cams], axis=0)
+        good = pts[seen >= min_fraction]
+        kept.append(good)
+        have += len(good)
+    points = np.concatenate(kept)[:count] if kept else np.zeros((0, 3))
+    if len(points) < count:
+        raise ValueError(f"only {len(points)} of {count} random points are seen by "
+                         f"{min_fraction:.0%} of the cameras")
+    return points.astype(np.float32)
+
+
+def initial_scene(points: np.ndarray, colors: np.ndarray | None, *, sh_degree: int = 3,
+                  opacity: float = 0.1) -> Scene:
+    """Isotropic Gaussians at `points` (the reference initialisation).
+
+    Scales are the root mean squared distance to the 3 nearest other points, colours the
+    points' RGB as SH degree 0 (grey without colours), higher SH zero, opacity 0.1.
+
+    Args:
+      points: (p, 3) positions.
+      colors: (p, 3) RGB in [0, 1] or None.
+      sh_degree: SH degree of the scene (its sh_rest is allocated at this degree).
+      opacity: initial opacity.
+    """
+    points = np.asarray(points, np.float32)
+    p = points.shape[0]
+    k = min(4, p)
+    dist, _ = cKDTree(points).query(points, k=k)
+    dist = np.asarray(dist).reshape(p, k)[:, 1:]
+    mean_sq = np.mean(np.square(dist), axis=1) if k > 1 else np.ones(p)
+    log_scales = 0.5 * np.log(np.maximum(mean_sq, 1e-7))
+    rgb = np.full((p, 3), 0.5, np.float32) if colors is None else np.asarray(colors, np.float32)
+    quats = np.zeros((p, 4), np.float32)
+    quats[:, 0] = 1.0
+    return Scene(means=points, log_scales=np.repeat(log_scales[:, None], 3, 1).astype(np.float32),
+                 quats=quats,
+                 opacity_logits=np.full(p, math.log(opacity / (1 - opacity)), np.float32),
+                 sh_dc=((rgb - 0.5) / SH_C0).astype(np.float32),
+                 sh_rest=np.zeros((p, sh_rest_count(sh_degree), 3), np.float32))
