@@ -2,8 +2,9 @@
 
 `load_dataset(path)` reads a NeRF-synthetic folder (transforms_train.json and
 transforms_test.json), an instant-ngp folder (transforms.json), an INRIA folder
-(cameras.json + images/) or a COLMAP folder (sparse/0 + images/). Formats without a test split
-hold out every `holdout_every`-th view (the 3DGS evaluation convention, 8). COLMAP
+(cameras.json + images/) or a COLMAP folder (sparse/0 + images/) through
+`refine.image_views`: formats without a test split hold out every 8th view (the 3DGS
+evaluation convention). COLMAP
 points3D.txt/.bin become the SfM points. Lens distortion (instant-ngp k1, k2, p1, p2; COLMAP
 radial models) is ignored: images are used as they are with a pinhole model.
 
@@ -22,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ghap_jax.cameras import Camera, CameraFormatError
-from ghap_jax.refine import Views, load_image_views
+from ghap_jax.refine import Views, image_views
 from ghap_jax.scene import SH_C0, Scene, sh_rest_count
 
 
@@ -42,43 +43,27 @@ class Dataset(NamedTuple):
     colors: np.ndarray | None = None
 
 
-def _split(views: Views, keep: Sequence[int]) -> Views:
-    keep = list(keep)
-    return Views(views.images[keep], tuple(views.cameras[i] for i in keep),
-                 None if views.alphas is None else views.alphas[keep],
-                 tuple(views.names[i] for i in keep))
-
-
 def load_dataset(path: str | Path, *, downscale: int = 1,
-                 background: Sequence[float] = (0.0, 0.0, 0.0), holdout_every: int = 8,
-                 train_limit: int | None = None, test_limit: int | None = None) -> Dataset:
+                 background: Sequence[float] = (0.0, 0.0, 0.0), train_limit: int | None = None,
+                 test_limit: int | None = None) -> Dataset:
     """Posed photographs of a capture (module docstring), downscaled on load.
 
     Args:
       path: the dataset folder (or a transforms json / cameras.json inside it).
       downscale: integer area-average factor.
       background: RGB composited under transparent pixels (NeRF-synthetic RGBA).
-      holdout_every: without a test split, every this-many-th view is held out (0: none).
-      train_limit, test_limit: keep at most this many views of each split.
+      train_limit, test_limit: keep at most this many views of each split (None: all).
 
     Raises:
       CameraFormatError: unreadable cameras, images or points.
+      ValueError: too few views to hold some out.
     """
     path = Path(path)
-    root = path.parent if path.is_file() else path
-    load = lambda p, limit: load_image_views(p, background=background,  # noqa: E731
-                                             downscale=downscale, limit=limit)
-    if (root / "transforms_train.json").is_file():
-        train = load(root / "transforms_train.json", train_limit)
-        test_file = root / "transforms_test.json"
-        test = load(test_file, test_limit) if test_file.is_file() else _split(train, [])
-        return Dataset(train, test)
-    views = load(path, None)
-    test_ids = [i for i in range(len(views)) if holdout_every and i % holdout_every == 0]
-    train_ids = [i for i in range(len(views)) if i not in set(test_ids)]
-    points, colors = read_colmap_points(root)
-    return Dataset(_split(views, train_ids[:train_limit]), _split(views, test_ids[:test_limit]),
-                   points, colors)
+    train, test = image_views(path, background=background, downscale=downscale,
+                              limit=train_limit,
+                              heldout=test_limit if test_limit is not None else 1 << 30)
+    points, colors = read_colmap_points(path if path.is_dir() else path.parent)
+    return Dataset(train, test, points, colors)
 
 
 def read_colmap_points(folder: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:

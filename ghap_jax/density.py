@@ -14,7 +14,7 @@ Rules (one call of `densify_and_prune`, as in the reference `densify_and_prune`)
   one child takes the parent's slot, the other a free slot; both start with zero moments;
 - prune: opacity < `min_opacity`, largest scale > `max_world_size` x extent, and (after the
   first opacity reset) a screen radius seen since the last densification above
-  `max_screen_size` of the image width; new and split Gaussians have no radius yet;
+  `max_screen_size` pixels; new and split Gaussians have no radius yet;
 - the count is capped at min(`max_count`, N): when fewer free slots are left than marked
   Gaussians, the highest gradients are served first.
 
@@ -48,9 +48,10 @@ class DensityConfig:
       min_opacity: Gaussians below this opacity are pruned.
       max_world_size: Gaussians whose largest scale exceeds this fraction of the extent are
         pruned.
-      max_screen_size: Gaussians whose screen radius (3 sigma of the 2D covariance's major
-        axis) exceeded this fraction of the image width are pruned (reference: 20 px of
-        800); applied only after the first opacity reset.
+      max_screen_size: Gaussians whose screen radius (3 sigma of the dilated 2D covariance's
+        major axis) exceeded this many pixels of the training images are pruned (the
+        reference's 20 px at any training resolution); applied only after the first opacity
+        reset.
       reset_opacity: opacity reset caps every opacity at this value.
       max_count: cap on the number of Gaussians (also bounded by the buffer size).
     """
@@ -59,7 +60,7 @@ class DensityConfig:
     percent_dense: float = 0.01
     min_opacity: float = 0.005
     max_world_size: float = 0.1
-    max_screen_size: float = 20.0 / 800.0
+    max_screen_size: float = 20.0
     reset_opacity: float = 0.01
     max_count: int = 1_000_000
 
@@ -76,7 +77,7 @@ class DensityStats(NamedTuple):
     Attributes:
       grad_sum: (N,) sum of the view-space positional gradient norms (NDC units).
       views: (N,) number of views in which the Gaussian was visible.
-      max_radius: (N,) largest screen radius seen, as a fraction of the image width.
+      max_radius: (N,) largest screen radius seen, in pixels.
     """
 
     grad_sum: jax.Array

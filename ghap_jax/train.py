@@ -236,7 +236,7 @@ def _render_with_screen(scene: Scene, camera: Camera, background: Array, uv_shif
     mid = 0.5 * (conic[:, 0] + conic[:, 2])
     det = conic[:, 0] * conic[:, 2] - conic[:, 1] ** 2
     smallest = mid - jnp.sqrt(jnp.maximum(mid * mid - det, 0.0))  # 1 / largest variance
-    radius = 3.0 * jax.lax.rsqrt(jnp.maximum(smallest, 1e-12)) / camera.width
+    radius = 3.0 * jax.lax.rsqrt(jnp.maximum(smallest, 1e-12))  # pixels
     return out.image, (bins.needed, tiles > 0, jnp.where(tiles > 0, radius, 0.0))
 
 
@@ -610,6 +610,13 @@ def train(dataset: Dataset, config: TrainConfig = TrainConfig(), *,
         params, adam, stats, loss, _ = out
         state = state._replace(params=params, adam=adam, stats=stats, step=step,
                                capacity=spec.capacity)
+        if config.eval_every and step % config.eval_every == 0 and step != config.steps:
+            # scored before this step's density control and reset, as the reference does
+            scores = score(state)
+            if scores is not None:
+                last_psnr = scores.psnr
+                eval_steps.append(step)
+                eval_psnr.append(last_psnr)
         densifying = not state.reduced and step < sched.densify_until
         if (densifying and step > sched.densify_from and step % sched.densify_every == 0):
             state = _grow_for(state, config, cap, events)
@@ -636,12 +643,6 @@ def train(dataset: Dataset, config: TrainConfig = TrainConfig(), *,
             spec = dataclasses.replace(spec, capacity=state.capacity)
         losses.append(float(loss))
         counts.append(count)
-        if config.eval_every and step % config.eval_every == 0 and step != config.steps:
-            scores = score(state)
-            if scores is not None:
-                last_psnr = scores.psnr
-                eval_steps.append(step)
-                eval_psnr.append(last_psnr)
         if checkpoint is not None and checkpoint_every and step % checkpoint_every == 0:
             save_checkpoint(checkpoint, state)
         if progress is not None:

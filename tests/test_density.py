@@ -28,7 +28,7 @@ def _case():
 
     0: small, high gradient -> clone     1: large, high gradient -> split
     2: opacity 0.003 -> pruned            3: scale 2 > 0.1 x extent -> pruned
-    4: screen radius 0.05 -> pruned only with prune_screen
+    4: screen radius 25 px -> pruned only with prune_screen
     5: gradient just below the threshold -> untouched
     """
     rng = np.random.default_rng(0)
@@ -45,7 +45,7 @@ def _case():
     active = jnp.asarray(np.arange(N) < 6)
     views = np.array([4, 2, 1, 1, 1, 5, 0, 0, 0, 0], np.float32)
     avg = np.array([3e-4, 5e-4, 0, 0, 0, 1.9e-4, 0, 0, 0, 0], np.float32)
-    radius = np.array([0.01, 0.01, 0, 0, 0.05, 0.01, 0, 0, 0, 0], np.float32)
+    radius = np.array([3, 3, 0, 0, 25, 19, 0, 0, 0, 0], np.float32)
     stats = DensityStats(jnp.asarray(avg * views), jnp.asarray(views), jnp.asarray(radius))
     return params, active, stats
 

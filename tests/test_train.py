@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 
@@ -138,8 +137,6 @@ def test_random_points_lie_in_the_view_volume():
 def _write_capture(folder, views: Views, first: int) -> None:
     from PIL import Image
 
-    from ghap_jax.cameras import save_inria_cameras
-
     (folder / "images").mkdir(exist_ok=True)
     for i, img in enumerate(views.images):
         Image.fromarray((np.clip(img, 0, 1) * 255).round().astype(np.uint8)).save(
@@ -148,7 +145,7 @@ def _write_capture(folder, views: Views, first: int) -> None:
 
 def test_cli_train_reduce_at_end_to_end(dataset, tmp_path, capsys):
     from ghap_jax.cameras import save_inria_cameras
-    from ghap_jax.cli_train import add_parser
+    from ghap_jax.cli import build_parser
 
     # an INRIA folder: cameras.json + images/; every 8th view (0, 8) is held out
     cams = dataset.train.cameras + dataset.test.cameras
@@ -159,9 +156,7 @@ def test_cli_train_reduce_at_end_to_end(dataset, tmp_path, capsys):
     save_inria_cameras(capture / "cameras.json", cams, [f"{i:03d}" for i in range(len(cams))])
     out = tmp_path / "out" / "scene.ply"
     out.parent.mkdir()
-    parser = argparse.ArgumentParser()
-    add_parser(parser.add_subparsers())
-    args = parser.parse_args(["train", str(capture), str(out), "--steps", "40",
+    args = build_parser().parse_args(["train", str(capture), str(out), "--steps", "40",
                               "--reduce-at", "20", "--count", "7", "--init-points", "48",
                               "--max-gaussians", "160", "--buffer", "fixed", "--background",
                               "1,1,1", "--json"])
@@ -177,7 +172,7 @@ def test_cli_train_reduce_at_end_to_end(dataset, tmp_path, capsys):
     assert read_scene(out).count == 7
     assert len(load_inria_cameras(out.parent / "cameras.json")) == len(cams)
     # a second run refuses to overwrite without --force (exit code 2 through the guard)
-    from ghap_jax.cli import UsageError
+    from ghap_jax.cli._common import UsageError
 
     with pytest.raises(UsageError, match="exists"):
         args.run(args)

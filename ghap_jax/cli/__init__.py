@@ -27,7 +27,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from ghap_jax.cli import compact, convert, demo, info, reduce, refine, render
+from ghap_jax.cli import compact, convert, demo, info, reduce, refine, render, train
 from ghap_jax.cli import eval as eval_command
 from ghap_jax.cli._common import (
     EXIT_DATA,
@@ -39,7 +39,7 @@ from ghap_jax.cli._common import (
     guarded,
 )
 
-COMMANDS = (info, reduce, convert, refine, compact, eval_command, render, demo)
+COMMANDS = (info, reduce, convert, refine, compact, eval_command, render, demo, train)
 
 __all__ = ["COMMANDS", "EXIT_DATA", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE",
            "UsageError", "build_parser", "main"]

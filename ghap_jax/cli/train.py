@@ -11,33 +11,34 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
+
+from ghap_jax.cli._common import (EXIT_OK, DataError, UsageError, add_force, add_json,
+                                  check_output, parse_rgb, positive_int, print_json,
+                                  refusals)
 
 DEFAULT_STEPS = 30_000
 
 
 def add_parser(subparsers) -> None:
     """Register the `train` command."""
-    from ghap_jax.cli import _parse_rgb, _positive_int
-
     p = subparsers.add_parser(
         "train", help="train a 3DGS scene on posed photographs (optionally GHAP part-way)",
         description=__doc__.splitlines()[0])
     p.add_argument("dataset", help="NeRF-synthetic / instant-ngp folder (transforms*.json), "
                                    "INRIA folder (cameras.json + images/) or COLMAP folder")
     p.add_argument("output", help="the trained scene (.ply); cameras.json is written beside it")
-    p.add_argument("--steps", type=_positive_int, default=DEFAULT_STEPS,
+    p.add_argument("--steps", type=positive_int, default=DEFAULT_STEPS,
                    help=f"optimisation steps (default {DEFAULT_STEPS}; every schedule scales "
                         "with it)")
-    p.add_argument("--downscale", type=_positive_int, default=1,
+    p.add_argument("--downscale", type=positive_int, default=1,
                    help="train on photographs shrunk by this integer factor")
-    p.add_argument("--reduce-at", type=_positive_int, metavar="K",
+    p.add_argument("--reduce-at", type=positive_int, metavar="K",
                    help="reduce after step K, then train on with densification off")
     amount = p.add_mutually_exclusive_group()
     amount.add_argument("--ratio", type=float, help="with --reduce-at: fraction to keep")
-    amount.add_argument("--count", type=_positive_int, help="with --reduce-at: exact count")
+    amount.add_argument("--count", type=positive_int, help="with --reduce-at: exact count")
     p.add_argument("--method", choices=("ghap", "random", "opacity", "significance"),
                    default="ghap", help="reducer of --reduce-at (default ghap)")
     p.add_argument("--eval-every", type=int, default=0, metavar="K",
@@ -46,23 +47,22 @@ def add_parser(subparsers) -> None:
     p.add_argument("--checkpoint", metavar="CKPT",
                    help="write a checkpoint here every --checkpoint-every steps and at the end")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="K")
-    p.add_argument("--background", type=_parse_rgb, default=None, metavar="R,G,B",
+    p.add_argument("--background", type=parse_rgb, default=None, metavar="R,G,B",
                    help="background colour (default white for NeRF-synthetic, else black)")
-    p.add_argument("--max-gaussians", type=_positive_int, default=1_000_000,
+    p.add_argument("--max-gaussians", type=positive_int, default=1_000_000,
                    help="cap on the Gaussian count (default 1,000,000)")
-    p.add_argument("--init-points", type=_positive_int, default=100_000,
+    p.add_argument("--init-points", type=positive_int, default=100_000,
                    help="random initial points when the dataset has no SfM points")
     p.add_argument("--buffer", choices=("fixed", "bucket"), default="bucket",
                    help="parameter buffers: grown in powers of two (default) or one of the "
                         "cap's size")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--force", action="store_true", help="replace existing outputs")
-    p.add_argument("--json", action="store_true", help="print one JSON report")
+    add_force(p)
+    add_json(p)
     p.set_defaults(run=run)
 
 
 def _config(args: argparse.Namespace, background):
-    from ghap_jax.cli import UsageError
     from ghap_jax.density import DensityConfig
     from ghap_jax.train import ReduceAt, TrainConfig
 
@@ -87,17 +87,14 @@ def _config(args: argparse.Namespace, background):
 
 
 def _outputs(args: argparse.Namespace) -> tuple[Path, Path]:
-    from ghap_jax.cli import UsageError
-
+    """(the .ply, cameras.json beside it), refused before any work as `check_output` does."""
     out = Path(args.output)
-    cams = out.parent / "cameras.json"
     if out.suffix.lower() != ".ply":
         raise UsageError(f"{out}: the output must be a .ply")
-    if not out.parent.is_dir():
-        raise UsageError(f"{out}: folder {out.parent} does not exist")
-    for path in (out, cams):
-        if path.exists() and not args.force:
-            raise UsageError(f"{path}: exists (pass --force to replace it)")
+    check_output(Path(args.dataset), out, args.force)
+    cams = out.parent / "cameras.json"
+    if cams.exists() and not args.force:
+        raise UsageError(f"{cams}: exists (pass --force to replace it)")
     return out, cams
 
 
@@ -106,25 +103,25 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ghap_jax import train
-    from ghap_jax.cameras import CameraFormatError, resize, save_inria_cameras
-    from ghap_jax.cli import EXIT_OK, UsageError
+    from ghap_jax.cameras import resize, save_inria_cameras
     from ghap_jax.datasets import load_dataset
     from ghap_jax.io import atomic_output, write_ply
 
     out, cams_path = _outputs(args)
     root = Path(args.dataset)
     if not root.exists():
-        raise CameraFormatError(f"{root}: no such file or folder")
+        raise DataError(f"{root}: no such file or folder")
     nerf = (root if root.is_dir() else root.parent) / "transforms_train.json"
     background = args.background or ((1.0, 1.0, 1.0) if nerf.is_file() else (0.0, 0.0, 0.0))
     config = _config(args, background)
-    dataset = load_dataset(root, downscale=args.downscale, background=background)
+    with refusals(root):
+        dataset = load_dataset(root, downscale=args.downscale, background=background)
     state = None
     if args.resume:
         try:
             state = train.load_checkpoint(args.resume)
         except ValueError as err:
-            raise CameraFormatError(str(err)) from None
+            raise DataError(str(err)) from None
         if state.step > config.steps:
             raise UsageError(f"{args.resume}: at step {state.step}, past --steps {config.steps}")
     with tqdm(total=config.steps, initial=0 if state is None else state.step, desc="training",
@@ -139,11 +136,11 @@ def run(args: argparse.Namespace) -> int:
                                             checkpoint=args.checkpoint,
                                             checkpoint_every=max(args.checkpoint_every, 0),
                                             progress=progress)
-    with atomic_output(out) as tmp:
-        write_ply(scene, tmp)
     full = lambda c: resize(c, c.width * args.downscale, c.height * args.downscale)  # noqa
     views = dataset.train.cameras + dataset.test.cameras
-    with atomic_output(cams_path) as tmp:
+    with refusals(out, output=out), atomic_output(out) as tmp:
+        write_ply(scene, tmp)
+    with refusals(cams_path, output=cams_path), atomic_output(cams_path) as tmp:
         save_inria_cameras(tmp, [full(c) for c in views],
                            list(dataset.train.names) + list(dataset.test.names))
     report = train.summary(history, state)
@@ -151,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
                   config={k: v for k, v in dataclasses.asdict(config).items()
                           if k in ("steps", "background", "buffer", "seed")})
     if args.json:
-        print(json.dumps(report))
+        print_json(report)
     else:
         test = report.get("test") or {}
         psnr = f", test PSNR {test['psnr']:.2f} dB" if test else ""
