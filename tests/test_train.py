@@ -143,6 +143,7 @@ def _write_capture(folder, views: Views, first: int) -> None:
             folder / "images" / f"{first + i:03d}.png")
 
 
+@pytest.mark.slow
 def test_cli_train_reduce_at_end_to_end(dataset, tmp_path, capsys):
     from ghap_jax.cameras import save_inria_cameras
     from ghap_jax.cli import build_parser
