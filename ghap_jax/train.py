@@ -37,14 +37,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ghap_jax import density, splat
+from ghap_jax import density, functional, splat
 from ghap_jax.baselines import BaselineConfig, prune
 from ghap_jax.cameras import Camera
 from ghap_jax.datasets import Dataset, initial_scene, random_view_points
-from ghap_jax.reduce import ReduceConfig
-from ghap_jax.reduce import reduce as ghap_reduce
-from ghap_jax.refine import Scores, Views, camera_extent, camera_order, evaluate, loss_fn
-from ghap_jax.scene import OPACITY_LOGIT_LIMIT, Scene, sh_rest_count
+from ghap_jax.plan import ReduceConfig
+from ghap_jax.refine import Scores, camera_extent, camera_order, evaluate, loss_fn
+from ghap_jax.scene import OPACITY_LOGIT_LIMIT, Scene, as_numpy, sh_rest_count
 
 Array = Any
 
@@ -448,16 +447,22 @@ def load_checkpoint(path: str | Path) -> TrainState:
 
 # --------------------------------------------------------------------------- reduction
 
+_ghap = jax.jit(functional.reduce, static_argnames=("count", "config"))
+
+
 def reduce_scene(scene: Scene, count: int, method: str, *, cameras: Sequence[Camera] = (),
                  seed: int = 0) -> Scene:
     """`scene` reduced to exactly `count` Gaussians by GHAP or a baseline.
 
-    The one place the trainer calls a reducer: GHAP through `ghap_jax.reduce.reduce` (the
-    host driver; `ghap_jax.functional.reduce` is the same computation as a pure function).
-    "significance" scores over `cameras` (the training views).
+    The one place the trainer calls a reducer: GHAP is `ghap_jax.functional.reduce` (the
+    pure function, jitted with count static; the same scene as `gj.reduce(scene,
+    count=count, config=ReduceConfig(seed=seed))`). "significance" scores over `cameras`
+    (the training views).
     """
     if method == "ghap":
-        return ghap_reduce(scene, count=count, config=ReduceConfig(seed=seed))[0]
+        scene = jax.tree_util.tree_map(jnp.asarray, scene)
+        return as_numpy(_ghap(scene, count, config=ReduceConfig(),
+                              key=jax.random.PRNGKey(seed))[0])
     return prune(scene, count=count, config=BaselineConfig(method=method, seed=seed),
                  cameras=tuple(cameras) or None)[0]
 
