@@ -13,7 +13,8 @@ still densify from stable gradients (`schedule`).
 The Gaussians live in padded buffers with an `active` mask. `buffer="fixed"` allocates the
 cap (`DensityConfig.max_count`) once, so the jitted step is traced once per render capacity;
 `buffer="bucket"` grows the buffer in powers of two as densification needs it (a retrace per
-bucket, less work per step while the scene is small). Both give the same training.
+bucket, less work per step while the scene is small). Both give the same training;
+"bucket" is the default (measured 2.4x faster on lego at 1/8, notes/train.md).
 
 `ReduceAt(step, count | ratio, method)` reduces the scene at that step with GHAP (or a
 `ghap_jax.baselines` pruning rule), resets the optimiser state, and trains on with
@@ -135,7 +136,7 @@ class TrainConfig:
     densify_every: int | None = None
     reset_every: int | None = None
     density: density.DensityConfig = density.DensityConfig()
-    buffer: str = "fixed"
+    buffer: str = "bucket"
     init_points: int = 100_000
     eval_every: int = 0
     seed: int = 0
