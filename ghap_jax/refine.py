@@ -28,6 +28,7 @@ import optax
 
 from ghap_jax import metrics, splat
 from ghap_jax.cameras import Camera, CameraFormatError, CameraSet, load_cameras, resize
+from ghap_jax.rigs import group_by_size
 from ghap_jax.scene import Scene
 
 Array = Any
@@ -53,6 +54,11 @@ class RefineConfig:
         last step); 0: only before and after.
       background: (3,) RGB composited behind the scene (must match the targets').
       seed: PRNG seed of the camera order when `refine` gets no key.
+      anchor_weight: weight of the mean squared change of colour (SH dc, in RGB units) and
+        opacity from the starting scene, added to the loss: keeps Gaussians that the
+        training views barely constrain near their reduced values.
+      keep_best: with validation views, return the parameters of the scoring (every
+        `eval_every` steps, and the start) with the best validation PSNR (early stopping).
       render: renderer settings of the training renders ("max" footprint: bins stay valid
         while opacities change).
     """
@@ -70,6 +76,8 @@ class RefineConfig:
     eval_every: int = 100
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0
+    anchor_weight: float = 0.0
+    keep_best: bool = True
     render: splat.RenderConfig = splat.FINETUNE_CONFIG
 
     def __post_init__(self) -> None:
@@ -79,6 +87,8 @@ class RefineConfig:
             raise ValueError(f"downscale must be a positive integer, got {self.downscale}")
         if not 0.0 <= self.dssim_weight <= 1.0:
             raise ValueError(f"dssim_weight must be in [0, 1], got {self.dssim_weight}")
+        if self.anchor_weight < 0:
+            raise ValueError(f"anchor_weight must be >= 0, got {self.anchor_weight}")
 
 
 class Views(NamedTuple):
@@ -111,7 +121,9 @@ class RefineHistory(NamedTuple):
       eval_psnr: (e,) mean held-out PSNR at those steps (empty without held-out views).
       seconds: wall time of the loop (compilation included).
       prepare_seconds: wall time of projecting and binning the training cameras.
-      traces: times the training step was traced (1 for frozen geometry).
+      traces: times the training step was traced (1 per image size for frozen geometry).
+      val_psnr: (e,) mean validation PSNR at `eval_steps` (empty without validation views).
+      best_step: the step whose parameters were returned (`steps` without validation).
     """
 
     loss: np.ndarray
@@ -121,6 +133,8 @@ class RefineHistory(NamedTuple):
     seconds: float
     prepare_seconds: float
     traces: int
+    val_psnr: np.ndarray = np.zeros(0)
+    best_step: int = 0
 
 
 # --------------------------------------------------------------------------- images
@@ -260,6 +274,14 @@ def teacher_views(teacher: Scene, cameras: Sequence[Camera], *,
     return Views(images, cameras, alphas, names)
 
 
+def teacher_rig_views(teacher: Scene, rig: CameraSet, *,
+                      background: Sequence[float] = (0.0, 0.0, 0.0),
+                      config: splat.RenderConfig = splat.RenderConfig()) -> list[Views]:
+    """`teacher_views` of a rig that may mix image sizes: one `Views` per size."""
+    return [teacher_views(teacher, g.cameras, background=background, config=config,
+                          names=g.names) for g in group_by_size(rig)]
+
+
 def render_all(scene: Scene, cameras: Sequence[Camera], *,
                background: Sequence[float] = (0.0, 0.0, 0.0),
                config: splat.RenderConfig = splat.RenderConfig()
@@ -328,6 +350,27 @@ def evaluate(scene: Scene, views: Views, *, background: Sequence[float] = (0.0, 
     return score_images(images, views, with_lpips=with_lpips)
 
 
+def evaluate_groups(scene: Scene, groups: "ViewGroups", *,
+                    background: Sequence[float] = (0.0, 0.0, 0.0),
+                    with_lpips: bool = False) -> Scores:
+    """`evaluate` over one or more `Views` groups: every score averaged over all views."""
+    groups = _as_groups(groups)
+    if not groups:
+        raise ValueError("no views to score")
+    scores = [(evaluate(scene, g, background=background, with_lpips=with_lpips), len(g))
+              for g in groups]
+
+    def avg(field: str) -> float | None:
+        vals = [(getattr(s, field), n) for s, n in scores]
+        vals = [(v, n) for v, n in vals if v is not None and math.isfinite(v)]
+        if not vals:
+            return None if field == "lpips" else float("nan")
+        return sum(v * n for v, n in vals) / sum(n for _, n in vals)
+
+    return Scores(psnr=avg("psnr"), psnr_masked=avg("psnr_masked"), ssim=avg("ssim"),
+                  lpips=avg("lpips") if with_lpips else None)
+
+
 # --------------------------------------------------------------------------- the step
 
 @dataclasses.dataclass(frozen=True)
@@ -338,6 +381,7 @@ class _Spec:
     dssim_weight: float
     render: splat.RenderConfig
     capacity: splat.Capacity | None  # None: frozen geometry (views are `Prepared`)
+    anchor_weight: float = 0.0
 
 
 def _optimizer(lrs: tuple[tuple[str, float], ...]) -> optax.GradientTransformation:
@@ -364,10 +408,19 @@ def loss_fn(image: Array, target: Array, dssim_weight: float = 0.2) -> jax.Array
     return (1.0 - dssim_weight) * l1 + dssim_weight * (1.0 - metrics.ssim(image, target))
 
 
+def anchor_penalty(params: dict, start: dict) -> jax.Array:
+    """Mean squared change from `start` of the base colour (SH dc in RGB units, C0 * dc)
+    and of the opacity (sigmoid of the logits), summed: 0 at the start."""
+    dc = splat.SH_C0 * (params["sh_dc"] - start["sh_dc"])
+    opacity = jax.nn.sigmoid(params["opacity_logits"]) - jax.nn.sigmoid(start["opacity_logits"])
+    return jnp.mean(jnp.sum(dc * dc, axis=-1)) + jnp.mean(opacity * opacity)
+
+
 _TRACES = [0]
 
 
-def train_step(params: dict, opt_state, view, target: Array, background: Array, spec: _Spec):
+def train_step(params: dict, opt_state, view, target: Array, background: Array, spec: _Spec,
+               start: dict | None = None):
     """One Adam step on one view: (params, opt_state, loss, needed). Pure; jit with spec static.
 
     Args:
@@ -377,13 +430,17 @@ def train_step(params: dict, opt_state, view, target: Array, background: Array, 
       target: (H, W, 3) target image.
       background: (3,) RGB.
       spec: static settings.
+      start: the starting appearance (`sh_dc`, `opacity_logits`) for `spec.anchor_weight`.
     """
     _TRACES[0] += 1  # Python side effect: runs once per trace, never per call
     chex.assert_rank(target, 3)
 
     def objective(p):
         image, needed = _render_params(p, view, background, spec)
-        return loss_fn(image, target, spec.dssim_weight), needed
+        loss = loss_fn(image, target, spec.dssim_weight)
+        if spec.anchor_weight > 0 and start is not None:
+            loss = loss + spec.anchor_weight * anchor_penalty(p, start)
+        return loss, needed
 
     (loss, needed), grads = jax.value_and_grad(objective, has_aux=True)(params)
     updates, opt_state = _optimizer(spec.lrs).update(grads, opt_state, params)
@@ -407,9 +464,26 @@ def camera_order(key: jax.Array, num_cameras: int, steps: int) -> np.ndarray:
     return order[:steps].astype(np.int32)
 
 
+ViewGroups = Views | Sequence[Views]
+
+
+def _as_groups(views: ViewGroups | None) -> list[Views]:
+    if views is None:
+        return []
+    return [views] if isinstance(views, Views) else [v for v in views if len(v)]
+
+
+def mean_psnr(scene: Scene, groups: ViewGroups, *,
+              background: Sequence[float] = (0.0, 0.0, 0.0)) -> float:
+    """Mean PSNR over every view of one or more same-size `Views` groups."""
+    groups = _as_groups(groups)
+    total = sum(evaluate(scene, g, background=background).psnr * len(g) for g in groups)
+    return total / max(sum(len(g) for g in groups), 1)
+
+
 def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
-           config: RefineConfig = RefineConfig(), *, heldout: Views | None = None,
-           key: jax.Array | None = None,
+           config: RefineConfig = RefineConfig(), *, heldout: ViewGroups | None = None,
+           validation: ViewGroups | None = None, key: jax.Array | None = None,
            progress: Callable[[int, int, float, float | None], None] | None = None
            ) -> tuple[Scene, RefineHistory]:
     """Fine-tune colour and opacity (and geometry if configured) against target images.
@@ -419,60 +493,109 @@ def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
       targets: (m, H, W, 3) target images in [0, 1], background `config.background`.
       cameras: the m cameras of the targets (size W x H).
       config: settings.
-      heldout: views never trained on, scored every `config.eval_every` steps.
-      key: PRNG key of the camera order (default `jax.random.PRNGKey(config.seed)`).
-      progress: called after each step as progress(step, total, loss, last held-out PSNR).
+      heldout, validation, key, progress: see `refine_views`.
 
     Returns:
-      (refined scene, `RefineHistory`). With frozen geometry the means, log-scales,
-      quaternions and extras are the input's arrays, untouched.
+      (refined scene, `RefineHistory`), as `refine_views`.
     """
     cameras = tuple(cameras)
     targets = np.asarray(targets, np.float32)
     chex.assert_rank(targets, 4)
     if targets.shape[0] != len(cameras) or not cameras:
         raise ValueError(f"{targets.shape[0]} targets for {len(cameras)} cameras")
-    train = downscale_views(Views(targets, cameras), config.downscale)
-    if heldout is not None:
-        heldout = downscale_views(heldout, config.downscale)
+    return refine_views(scene, Views(targets, cameras), config, heldout=heldout,
+                        validation=validation, key=key, progress=progress)
+
+
+def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineConfig(), *,
+                 heldout: ViewGroups | None = None, validation: ViewGroups | None = None,
+                 key: jax.Array | None = None,
+                 progress: Callable[[int, int, float, float | None], None] | None = None
+                 ) -> tuple[Scene, RefineHistory]:
+    """Fine-tune against target views that may come in several image sizes.
+
+    Each group of `train` holds views of one size; the step compiles once per size. Steps
+    draw views from all groups in shuffled epochs (every view once per epoch), and every
+    view's loss is a per-pixel mean, so a small view weighs as much as a large one.
+
+    Args:
+      scene: the scene to refine (n Gaussians).
+      train: one `Views` or several (one image size each), background `config.background`.
+      config: settings.
+      heldout: views never trained on, scored (mean PSNR) every `config.eval_every` steps.
+      validation: views never trained on that choose the returned parameters when
+        `config.keep_best` (early stopping); scored with the held-out views.
+      key: PRNG key of the view order (default `jax.random.PRNGKey(config.seed)`).
+      progress: called after each step as progress(step, total, loss, last held-out PSNR
+        (validation PSNR without held-out views)).
+
+    Returns:
+      (refined scene, `RefineHistory`). With frozen geometry the means, log-scales,
+      quaternions and extras are the input's arrays, untouched.
+    """
+    groups = [downscale_views(g, config.downscale) for g in _as_groups(train)]
+    if not groups:
+        raise ValueError("no training views")
+    heldout_g = [downscale_views(g, config.downscale) for g in _as_groups(heldout)]
+    valid_g = [downscale_views(g, config.downscale) for g in _as_groups(validation)]
     key = jax.random.PRNGKey(config.seed) if key is None else key
     background = jnp.asarray(config.background, jnp.float32)
-    chex.assert_shape(train.images, (len(cameras), train.cameras[0].height,
-                                     train.cameras[0].width, 3))
+    for g in groups:
+        chex.assert_shape(g.images, (len(g), g.cameras[0].height, g.cameras[0].width, 3))
 
     lrs = {"sh_dc": config.lr_sh_dc, "sh_rest": config.lr_sh_rest,
            "opacity_logits": config.lr_opacity}
     names = APPEARANCE
-    t0 = time.perf_counter()
     if config.train_geometry:
         names = APPEARANCE + GEOMETRY
-        lrs.update(means=config.lr_means * camera_extent(train.cameras),
-                   log_scales=config.lr_scales, quats=config.lr_quats)
-        capacity = splat.estimate_capacity(scene, train.cameras, config.render)
-        views: list = list(train.cameras)
-    else:
-        capacity = None
-        views, _ = splat.prepare_cameras(scene, train.cameras, config=config.render)
+        lrs.update(means=config.lr_means * camera_extent(
+            [c for g in groups for c in g.cameras]), log_scales=config.lr_scales,
+            quats=config.lr_quats)
+    lr_spec = tuple((k, float(lrs[k])) for k in names)
+    t0 = time.perf_counter()
+    views: list = []
+    specs: list[_Spec] = []  # one per group (the capacity depends on the image size)
+    group_of: list[int] = []
+    for gi, g in enumerate(groups):
+        if config.train_geometry:
+            capacity = splat.estimate_capacity(scene, g.cameras, config.render)
+            views += list(g.cameras)
+        else:
+            capacity = None
+            preps, _ = splat.prepare_cameras(scene, g.cameras, config=config.render)
+            views += preps
+        specs.append(_Spec(lr_spec, float(config.dssim_weight), config.render, capacity,
+                           float(config.anchor_weight)))
+        group_of += [gi] * len(g)
     prepare_seconds = time.perf_counter() - t0
 
     params = {k: jnp.asarray(getattr(scene, k), jnp.float32) for k in names}
-    lr_spec = tuple((k, float(lrs[k])) for k in names)
-    spec = _Spec(lr_spec, float(config.dssim_weight), config.render, capacity)
+    start = {k: params[k] for k in ("sh_dc", "opacity_logits")}
     opt_state = _optimizer(lr_spec).init(params)
     order = camera_order(key, len(views), config.steps)
-    target_dev = [jnp.asarray(t) for t in train.images]
+    target_dev = [jnp.asarray(t) for g in groups for t in g.images]
 
-    def current() -> Scene:
-        return scene.replace(**{k: np.asarray(v) for k, v in params.items()})
+    def current(p: dict) -> Scene:
+        return scene.replace(**{k: np.asarray(v) for k, v in p.items()})
 
-    eval_steps, eval_psnr = [], []
+    eval_steps, eval_psnr, val_psnr = [], [], []
+    best = {"psnr": -math.inf, "params": params, "step": 0}
 
     def score(step: int) -> float | None:
-        if heldout is None or len(heldout) == 0:
+        if not heldout_g and not valid_g:
             return None
-        value = evaluate(current(), heldout, background=config.background).psnr
+        now = current(params)
         eval_steps.append(step)
-        eval_psnr.append(value)
+        value = None
+        if valid_g:
+            v = mean_psnr(now, valid_g, background=config.background)
+            val_psnr.append(v)
+            if v > best["psnr"]:
+                best.update(psnr=v, params=params, step=step)
+            value = v
+        if heldout_g:
+            value = mean_psnr(now, heldout_g, background=config.background)
+            eval_psnr.append(value)
         return value
 
     last_psnr = score(0)
@@ -480,14 +603,16 @@ def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
     traces0 = _TRACES[0]
     t1 = time.perf_counter()
     for step, cam in enumerate(order, start=1):
+        gi = group_of[cam]
         new_params, new_state, loss, needed = _train_step(
-            params, opt_state, views[cam], target_dev[cam], background, spec)
-        if spec.capacity is not None and not splat.fits(needed, spec.capacity):
+            params, opt_state, views[cam], target_dev[cam], background, specs[gi], start)
+        cap = specs[gi].capacity
+        if cap is not None and not splat.fits(needed, cap):
             # geometry moved so far that this camera overflowed (that step missed a few
             # contributions): grow the capacity for the next steps (recompiles once)
-            spec = dataclasses.replace(spec, capacity=splat.capacity_for(
-                np.maximum(np.asarray(needed), [spec.capacity.intersections,
-                                                spec.capacity.chunks]), config.render))
+            specs[gi] = dataclasses.replace(specs[gi], capacity=splat.capacity_for(
+                np.maximum(np.asarray(needed), [cap.intersections, cap.chunks]),
+                config.render))
         params, opt_state = new_params, new_state
         losses[step - 1] = float(loss)
         if config.eval_every and step % config.eval_every == 0 and step != config.steps:
@@ -497,7 +622,10 @@ def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
     if config.steps:
         last_psnr = score(config.steps)
     seconds = time.perf_counter() - t1
+    chosen = best["params"] if (valid_g and config.keep_best) else params
     history = RefineHistory(loss=losses, cameras=order, eval_steps=np.asarray(eval_steps),
                             eval_psnr=np.asarray(eval_psnr, np.float64), seconds=seconds,
-                            prepare_seconds=prepare_seconds, traces=_TRACES[0] - traces0)
-    return current(), history
+                            prepare_seconds=prepare_seconds, traces=_TRACES[0] - traces0,
+                            val_psnr=np.asarray(val_psnr, np.float64),
+                            best_step=int(best["step"]) if valid_g else config.steps)
+    return current(chosen), history
