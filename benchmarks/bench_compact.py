@@ -1,9 +1,11 @@
 """Compaction benchmark: GHAP reduction then data-free refinement of the biker scene.
 
 For each ratio (default 0.1 and 0.2), in a fresh subprocess: reduce the biker, render the full
-scene (the teacher) from training orbit views and from 24 held-out orbit views (another
-rig seed), score the reduced scene on the held-out views, refine it (frozen geometry) and score
-it again, with held-out PSNR every --eval-every steps. Records stage wall times and the peak
+scene (the teacher) from the `compact` rigs (`ghap_jax.targets.teacher_targets`: the sampled
+training rig at 0.5x-2x of --size, a same-family held-out rig, validation views, and the
+cross-family rig: 4:3 images at 0.5x, 1x, 1.5x with a narrow far and a wide close lens), score
+the reduced scene on both families, refine it (frozen geometry, mixed sizes, early stopping
+on the validation views) and score it again, with held-out PSNR every --eval-every steps. Records stage wall times and the peak
 RSS of the process. Prints one JSON line per ratio and a Markdown table.
 
   PYTHONPATH=. python benchmarks/bench_compact.py [--ratios 0.1 0.2] [--steps 3000]
@@ -29,24 +31,23 @@ def one(ratio: float, steps: int, views: int, heldout: int, size: int, eval_ever
     import jax
 
     from ghap_jax import metrics
-    from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
     from ghap_jax.reduce import reduce
-    from ghap_jax.refine import RefineConfig, evaluate, refine, teacher_views
+    from ghap_jax.refine import RefineConfig, refine_views
+    from ghap_jax.targets import TargetConfig, score_families, teacher_targets
 
     full = read_scene(BIKER)
     t0 = time.perf_counter()
     reduced, info = reduce(full, ratio=ratio)
     t_reduce = time.perf_counter() - t0
     t0 = time.perf_counter()
-    train = teacher_views(full, orbit_cameras(full, views, size, size, seed=0).cameras)
-    held = teacher_views(full, orbit_cameras(full, heldout, size, size, seed=1).cameras)
+    targets = teacher_targets(full, TargetConfig(views=views, heldout=heldout, resolution=size))
     t_teacher = time.perf_counter() - t0
     lp = metrics.lpips_available()
-    before = evaluate(reduced, held, with_lpips=lp)
+    before = score_families(reduced, targets, with_lpips=lp)
     config = RefineConfig(steps=steps, eval_every=eval_every)
     print(f"rho {ratio}: reduce {t_reduce:.1f} s, teacher {t_teacher:.1f} s, before "
-          f"{before.psnr:.2f} dB", file=sys.stderr, flush=True)
+          f"{before['same_family']['psnr']:.2f} dB", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
 
     def progress(step, total, loss, psnr):
@@ -54,17 +55,19 @@ def one(ratio: float, steps: int, views: int, heldout: int, size: int, eval_ever
             print(f"  step {step}/{total} loss {loss:.4f} held-out {psnr} "
                   f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
 
-    refined, hist = refine(reduced, train.images, train.cameras, config, heldout=held,
-                           progress=progress)
+    refined, hist = refine_views(reduced, targets.train, config, heldout=targets.same_family,
+                                 validation=targets.validation, progress=progress)
     t_refine = time.perf_counter() - t0
-    after = evaluate(refined, held, with_lpips=lp)
+    after = score_families(refined, targets, with_lpips=lp)
     return {
         "ratio": ratio, "input_count": full.count, "output_count": reduced.count,
         "size": size, "train_views": views, "heldout_views": heldout, "steps": steps,
         "reduce_s": round(t_reduce, 2), "teacher_s": round(t_teacher, 2),
         "refine_s": round(t_refine, 2), "prepare_s": round(hist.prepare_seconds, 2),
         "step_ms": round(1000 * hist.seconds / max(steps, 1), 1),
-        "before": before.as_dict(), "after": after.as_dict(),
+        "before": before["same_family"], "after": after["same_family"],
+        "cross_before": before["cross_family"], "cross_after": after["cross_family"],
+        "best_step": hist.best_step,
         "curve": [[int(s), round(float(p), 3)] for s, p in zip(hist.eval_steps,
                                                                  hist.eval_psnr)],
         "traces": hist.traces, "peak_rss_mb": round(
@@ -78,7 +81,7 @@ def main() -> None:
     p.add_argument("--ratios", type=float, nargs="+", default=[0.1, 0.2])
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--views", type=int, default=48)
-    p.add_argument("--heldout", type=int, default=24)
+    p.add_argument("--heldout", type=int, default=12)
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--eval-every", type=int, default=500)
     p.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
@@ -110,6 +113,14 @@ def main() -> None:
               f"{r['refine_s']} ({r['step_ms']}) | {r['steps']} | {b['psnr']:.2f} → "
               f"{a['psnr']:.2f} ({b['psnr_masked']:.2f} → {a['psnr_masked']:.2f}) | "
               f"{b['ssim']:.4f} → {a['ssim']:.4f} | {lpips} | {r['peak_rss_mb']} |")
+    print("\nCross-family PSNR (dB), reduce → compact, per cell:\n")
+    cells = list(rows[0]["cross_before"]) if rows else []
+    print("| ρ | " + " | ".join(cells) + " |")
+    print("|---|" + "---|" * len(cells))
+    for r in rows:
+        print(f"| {r['ratio']} | " + " | ".join(
+            f"{r['cross_before'][c]['psnr']:.2f} → {r['cross_after'][c]['psnr']:.2f}"
+            for c in cells) + " |")
 
 
 if __name__ == "__main__":

@@ -124,7 +124,9 @@ def one_scene(name: str, args) -> list[dict]:
     from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
     from ghap_jax.reduce import reduce, target_count
-    from ghap_jax.refine import RefineConfig, evaluate, refine, render_all, teacher_views
+    from ghap_jax.refine import (RefineConfig, evaluate, evaluate_groups, refine, render_all,
+                                 teacher_rig_views, teacher_views)
+    from ghap_jax.rigs import cross_family_rig
 
     path = SCENES[name]
     full = read_scene(path)
@@ -132,6 +134,8 @@ def one_scene(name: str, args) -> list[dict]:
     held = teacher_views(full, orbit_cameras(full, args.views, size, size, seed=1).cameras)
     train = teacher_views(full, orbit_cameras(full, args.train_views, size, size,
                                               seed=0).cameras)
+    cross = {k: teacher_rig_views(full, v) for k, v in
+             cross_family_rig(full, args.cross_per_cell, size, seed=1000).items()}
     lpips_ok = metrics.lpips_available()
     methods: dict[str, Callable[[int], object]] = {}
     for mname, cfg in ghap_methods().items():
@@ -164,7 +168,9 @@ def one_scene(name: str, args) -> list[dict]:
                 row = {"scene": name, "n": full.count, "ratio": rho, "method": mname,
                        "count": int(reduced.count), "seconds": round(secs, 3),
                        "first_s": round(first, 3),
-                       "before": evaluate(reduced, held, with_lpips=with_lpips).as_dict()}
+                       "before": evaluate(reduced, held, with_lpips=with_lpips).as_dict(),
+                       "cross_before": {k: round(evaluate_groups(reduced, v).psnr, 3)
+                                        for k, v in cross.items()}}
                 refine_this = args.refine_methods is None or mname in args.refine_methods
                 if rho in args.refine_ratios and args.refine_steps > 0 and refine_this:
                     cfg = RefineConfig(steps=args.refine_steps, eval_every=0)
@@ -172,6 +178,8 @@ def one_scene(name: str, args) -> list[dict]:
                     refined, _ = refine(reduced, train.images, train.cameras, cfg)
                     row["refine_s"] = round(time.perf_counter() - t0, 2)
                     row["after"] = evaluate(refined, held, with_lpips=with_lpips).as_dict()
+                    row["cross_after"] = {k: round(evaluate_groups(refined, v).psnr, 3)
+                                          for k, v in cross.items()}
                     if name == args.picture_scene:
                         keep_images[mname] = render_all(refined, held.cameras[:1])[0][0]
                 print(json.dumps(row), file=sys.stderr, flush=True)
@@ -232,6 +240,26 @@ def pivot(rows: list[dict], stage: str = "before") -> str:
     return "\n".join(lines)
 
 
+def cross_pivot(rows: list[dict], stage: str = "cross_before") -> str:
+    """Markdown: cross-family PSNR of the main methods per scene, ratio and cell (size and
+    framing of `rigs.cross_family_rig`), best in bold."""
+    methods = [m for m in PIVOT_METHODS if any(r["method"] == m for r in rows)]
+    lines = ["| scene | ρ | cell | " + " | ".join(methods) + " |",
+             "|---|---|---|" + "---|" * len(methods)]
+    for scene in sorted({r["scene"] for r in rows}):
+        for rho in sorted({r["ratio"] for r in rows if r["scene"] == scene}):
+            at = {r["method"]: r.get(stage) for r in rows
+                  if r["scene"] == scene and r["ratio"] == rho and r.get(stage)}
+            cells = sorted({c for v in at.values() for c in v})
+            for cell in cells:
+                got = {m: v[cell] for m, v in at.items() if cell in v}
+                best = max(got.values())
+                vals = [("–" if m not in got else f"**{got[m]:.2f}**" if got[m] == best
+                         else f"{got[m]:.2f}") for m in methods]
+                lines.append(f"| {scene} | {rho} | {cell} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
 def verdict(rows: list[dict], rho: float = 0.1) -> str:
     """Per scene at `rho`: where the default GHAP ranks before and after refinement."""
     out = []
@@ -268,6 +296,8 @@ def main() -> None:
     p.add_argument("--views", type=int, default=24, help="held-out orbit views")
     p.add_argument("--train-views", type=int, default=24, help="refinement orbit views")
     p.add_argument("--size", type=int, default=160)
+    p.add_argument("--cross-per-cell", type=int, default=4,
+                   help="cross-family views per (size, framing) cell (rigs.cross_family_rig)")
     p.add_argument("--methods", nargs="*", default=None)
     p.add_argument("--refine-methods", nargs="*", default=None,
                    help="methods given the refinement (default: all)")
@@ -312,6 +342,10 @@ def main() -> None:
             f"excluded; splat-transform: whole process). {st_note}.\n\n"
             f"{verdict(rows)}\n\nHeld-out PSNR (dB) before refinement, main methods:\n\n"
             f"{pivot(rows)}\n\nAfter the same refinement:\n\n{pivot(rows, 'after')}\n\n"
+            f"Cross-family PSNR (dB; `rigs.cross_family_rig`, 4:3 images at 0.5x, 1x, 1.5x of "
+            f"{args.size}, a narrow far and a wide close lens), before refinement:\n\n"
+            f"{cross_pivot(rows)}\n\nAfter refinement:\n\n{cross_pivot(rows, 'cross_after')}"
+            f"\n\n"
             f"![rate-distortion, biker](figures/rd_biker.png) "
             f"![rate-distortion, donut](figures/rd_donut.png) "
             f"![rate-distortion, sh3](figures/rd_sh3.png)\n\n"

@@ -20,7 +20,7 @@ from ghap_jax.cli._common import (
 
 DEFAULT_VIEWS = 48        # data-free teacher views for training
 DEFAULT_HELDOUT = 12      # held-out views (never trained on)
-DEFAULT_RESOLUTION = 256  # orbit image size (before --downscale)
+DEFAULT_RESOLUTION = 256  # reference image side (before --downscale); rigs use 0.5x-2x
 DEFAULT_STEPS = 1000
 COMPACT_STEPS = 300  # biker rho 0.1: +2.9 dB held-out after 100 steps (RESULTS_compact.md)
 
@@ -28,8 +28,8 @@ COMPACT_STEPS = 300  # biker rho 0.1: +2.9 dB held-out after 100 steps (RESULTS_
 def add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool = True) -> None:
     """Image size, background and held-out options shared by refine, compact and eval."""
     p.add_argument("--resolution", type=positive_int, default=DEFAULT_RESOLUTION,
-                   help=f"orbit image size in pixels before --downscale "
-                        f"(default {DEFAULT_RESOLUTION})")
+                   help=f"reference image side in pixels before --downscale; teacher views "
+                        f"use 0.5x to 2x of it (default {DEFAULT_RESOLUTION})")
     p.add_argument("--downscale", type=positive_int, default=1,
                    help="shrink images and cameras by this integer factor (default 1)")
     p.add_argument("--background", type=parse_rgb, default=(0.0, 0.0, 0.0), metavar="R,G,B",
@@ -53,16 +53,59 @@ def orbit_size(args: argparse.Namespace) -> int:
     return max(1, args.resolution // args.downscale)
 
 
-def targets(args: argparse.Namespace, teacher) -> tuple:
-    """(training Views, held-out Views) from --images or from renders of `teacher`."""
-    from ghap_jax.refine import image_views, teacher_split
+def add_cameras_option(p: argparse.ArgumentParser) -> None:
+    """`--cameras FILE`: the scene's cameras for the teacher renders (no orbit then)."""
+    p.add_argument("--cameras", metavar="FILE",
+                   help="the scene's cameras (INRIA cameras.json, COLMAP sparse/0, NeRF "
+                        "transforms): the teacher renders at those poses and at jittered poses "
+                        "between them, at their own size capped at 2x --resolution; every 8th "
+                        "camera and novel poses between cameras are held out (default: the "
+                        "data-free sampled rig; an INRIA output folder brings its own)")
+
+
+def resolve_input(args: argparse.Namespace) -> Path:
+    """The scene file of `args.input`: an INRIA output folder becomes its latest
+    point_cloud.ply, and its cameras.json becomes --cameras unless one was given."""
+    from ghap_jax import rigs
+    from ghap_jax.cameras import CameraFormatError
+
+    inp = Path(args.input)
+    if not rigs.is_inria_output(inp):
+        return inp
+    try:
+        ply, cams = rigs.inria_output(inp)
+    except CameraFormatError as err:
+        raise UsageError(str(err)) from None
+    if getattr(args, "cameras", None) is None and cams is not None:
+        args.cameras = str(cams)
+    return ply
+
+
+def target_config(args: argparse.Namespace, views: int | None):
+    """The `targets.TargetConfig` of the parsed options."""
+    from ghap_jax.targets import TargetConfig
+
+    return TargetConfig(views=views or DEFAULT_VIEWS,
+                        heldout=getattr(args, "heldout", DEFAULT_HELDOUT),
+                        resolution=args.resolution, downscale=args.downscale,
+                        seed=getattr(args, "seed", None) or 0)
+
+
+def targets(args: argparse.Namespace, teacher):
+    """`targets.Targets` from --images (photographs; no cross-family rig) or from renders
+    of `teacher` (data-free rigs, or --cameras)."""
+    from ghap_jax.cameras import load_cameras
+    from ghap_jax.refine import image_views
+    from ghap_jax.targets import Targets, teacher_targets
 
     if getattr(args, "images", None):
-        return image_views(args.images, background=args.background, downscale=args.downscale,
-                           limit=args.views, heldout=args.heldout)
-    return teacher_split(teacher, views=args.views or DEFAULT_VIEWS, heldout=args.heldout,
-                         size=orbit_size(args), seed=args.seed or 0,
-                         background=args.background)
+        train, held = image_views(args.images, background=args.background,
+                                  downscale=args.downscale, limit=args.views,
+                                  heldout=args.heldout)
+        return Targets(train=[train], same_family=[held], validation=[], cross_family={})
+    cameras = load_cameras(args.cameras) if getattr(args, "cameras", None) else None
+    return teacher_targets(teacher, target_config(args, args.views), cameras=cameras,
+                           background=args.background)
 
 
 def refine_config(args: argparse.Namespace, steps: int):
@@ -77,10 +120,12 @@ def refine_config(args: argparse.Namespace, steps: int):
         raise UsageError(str(err)) from None
 
 
-def _refine_with_progress(scene, train, heldout, config):
-    """`ghap_jax.refine.refine` with a step progress bar (loss, held-out PSNR) on stderr."""
-    from ghap_jax.refine import refine
+def _refine_with_progress(scene, targets, config):
+    """`ghap_jax.refine.refine_views` with a step progress bar (loss, PSNR, ETA) on stderr;
+    validation views (when there are any) choose the returned step."""
+    from ghap_jax.refine import refine_views
 
+    heldout = targets.same_family if config.eval_every else None
     with tqdm_bar(config.steps, "refining", "step") as bar:
         def progress(step: int, total: int, loss: float, psnr) -> None:
             bar.update(step - bar.n)
@@ -88,27 +133,46 @@ def _refine_with_progress(scene, train, heldout, config):
                 bar.set_postfix(loss=f"{loss:.4f}",
                                 psnr="-" if psnr is None else f"{psnr:.2f}", refresh=False)
 
-        return refine(scene, train.images, train.cameras, config, heldout=heldout,
-                      progress=progress)
+        return refine_views(scene, targets.train, config, heldout=heldout,
+                            validation=targets.validation or None, progress=progress)
 
 
-def refine_stage(scene, train, heldout, args, config) -> tuple:
-    """Score, refine, score again: (refined scene, history, report fields)."""
-    from ghap_jax.refine import score_report
+def _cross_report(scores: dict) -> dict:
+    return {"cells": scores["cross_family"], "mean": scores["cross_family_mean"],
+            "min_psnr": scores["cross_family_min_psnr"]}
 
+
+def refine_stage(scene, targets, args, config) -> tuple:
+    """Score (both families), refine, score again: (refined scene, history, report fields).
+
+    "before"/"after" are the same-family held-out scores (with LPIPS where installed);
+    "cross_family" holds the scores of every cell of the cross-family rig, before and after.
+    """
+    from ghap_jax.metrics import lpips_available
+    from ghap_jax.targets import score_families
+
+    lp = lpips_available()
     steps = config.steps
-    before = score_report(scene, heldout, background=args.background)
-    refined, history = _refine_with_progress(
-        scene, train, heldout=heldout if config.eval_every else None, config=config)
-    after = score_report(refined, heldout, background=args.background)
+    first = targets.train[0].cameras[0]
+    before = score_families(scene, targets, background=args.background, with_lpips=lp)
+    refined, history = _refine_with_progress(scene, targets, config)
+    after = score_families(refined, targets, background=args.background, with_lpips=lp)
     fields = {
-        "steps": steps, "train_views": len(train), "heldout_views": len(heldout),
-        "resolution": [train.cameras[0].width, train.cameras[0].height],
+        "steps": steps, "train_views": sum(len(v) for v in targets.train),
+        "heldout_views": sum(len(v) for v in targets.same_family),
+        "validation_views": sum(len(v) for v in targets.validation),
+        "resolution": ([first.width, first.height] if len(targets.train) == 1
+                       else [orbit_size(args)] * 2),
+        "train_sizes": sorted({(v.images.shape[2], v.images.shape[1])
+                               for v in targets.train}),
         "background": list(args.background), "train_geometry": args.train_geometry,
         "refine_seconds": round(history.seconds + history.prepare_seconds, 3),
+        "best_step": history.best_step,
         "loss_first": round(float(history.loss[:10].mean()), 5) if steps else None,
         "loss_last": round(float(history.loss[-10:].mean()), 5) if steps else None,
-        "before": before, "after": after,
+        "before": before["same_family"], "after": after["same_family"],
+        "cross_family": ({"before": _cross_report(before), "after": _cross_report(after)}
+                         if targets.cross_family else None),
     }
     return refined, history, fields
 
@@ -124,9 +188,21 @@ def print_scores(report: dict) -> None:
               f"{report['resolution'][1]}, background {report['background']}):")
         print(f"  before refinement: {line(report['before'])}")
         print(f"  after  refinement: {line(report['after'])}")
+        cross = report.get("cross_family")
+        if cross:
+            print("cross-family views (other sizes, lenses and distances), PSNR dB:")
+            for cell, b in cross["before"]["cells"].items():
+                a = cross["after"]["cells"][cell]
+                print(f"  {cell:>20}: {b['psnr']} -> {a['psnr']}")
     else:
         print(f"{report['views']} views, {report['resolution'][0]}x{report['resolution'][1]}, "
               f"background {report['background']}: {line(report['scores'])}")
+        if report.get("same_family"):
+            print(f"same-family views (compact's held-out rig): {line(report['same_family'])}")
+        if report.get("cross_family"):
+            print("cross-family views (other sizes, lenses and distances), PSNR dB:")
+            for cell, got in report["cross_family"]["cells"].items():
+                print(f"  {cell:>20}: {got['psnr']}")
     if not report.get("lpips_available", True):
         from ghap_jax.metrics import LPIPS_MISSING
         print(f"  ({LPIPS_MISSING})")

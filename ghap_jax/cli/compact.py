@@ -16,7 +16,8 @@ def add_parser(subparsers) -> None:
     """Register `compact`."""
     parser = subparsers.add_parser("compact", help="reduce, then refine against the input's "
                                    "renders (or photographs)")
-    parser.add_argument("input")
+    parser.add_argument("input", help="a scene file, or an INRIA output folder (its latest "
+                        "point_cloud.ply, and its cameras.json as --cameras)")
     parser.add_argument("output", help="output .ply (never the input; see --force)")
     options.add_reduce_options(parser)
     src = parser.add_mutually_exclusive_group()
@@ -28,30 +29,32 @@ def add_parser(subparsers) -> None:
                         help=f"refinement steps (default {_views.COMPACT_STEPS}; 0: reduce "
                              "only)")
     _views.add_view_options(parser, training=True, seed=False)  # --seed is a reduce option
+    _views.add_cameras_option(parser)
     add_force(parser)
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Reduce, refine, write atomically, print the report."""
-    inp, out = Path(args.input), Path(args.output)
+    out = Path(args.output)
+    inp = _views.resolve_input(args)
     options.check_amount(args)
     check_output(inp, out, args.force)
     config = options.reduce_config(args)
     refine_config = _views.refine_config(args, args.steps)
     t0 = time.perf_counter()
-    scene = read_scene(args.input, args.on_invalid)
+    scene = read_scene(str(inp), args.on_invalid)
     reduced, info = reduce_scene(args, scene, inp, config)
     t_reduce = time.perf_counter() - t0
     t1 = time.perf_counter()
     args.views = None if args.images else args.teacher_views
-    train, heldout = _views.targets(args, scene)
+    targets = _views.targets(args, scene)
     t_targets = time.perf_counter() - t1
-    refined, _, fields = _views.refine_stage(reduced, train, heldout, args, refine_config)
+    refined, _, fields = _views.refine_stage(reduced, targets, args, refine_config)
     summary = (f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
                f"reduction ({args.method}) {t_reduce:.1f} s, targets {t_targets:.1f} s, "
                f"refinement {fields['refine_seconds']:.1f} s ({args.steps} steps on "
-               f"{len(train)} views)")
+               f"{fields['train_views']} views)")
     return _views.write_refined(args, refined, out, t0, summary,
                                 input_count=info.input_count, output_count=info.output_count,
                                 method=args.method, reduce_seconds=round(t_reduce, 3),

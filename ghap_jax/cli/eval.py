@@ -57,6 +57,24 @@ def _views_of(args: argparse.Namespace):
     return teacher_views(reference, cams, background=args.background, names=names)
 
 
+def _families(scene, args: argparse.Namespace) -> dict:
+    """Same-family and cross-family scores against --reference renders (`compact`'s rigs:
+    data-free, or from --cameras); empty with --images."""
+    if not args.reference:
+        return {}
+    from ghap_jax.cameras import load_cameras
+    from ghap_jax.targets import score_families, teacher_targets
+
+    cameras = load_cameras(args.cameras) if args.cameras else None
+    targets = teacher_targets(read_scene(args.reference), _views.target_config(args, None),
+                              cameras=cameras, background=args.background,
+                              scoring_only=True)
+    got = score_families(scene, targets, background=args.background)
+    return {"same_family": got["same_family"],
+            "cross_family": {"cells": got["cross_family"], "mean": got["cross_family_mean"],
+                             "min_psnr": got["cross_family_min_psnr"]}}
+
+
 def run(args: argparse.Namespace) -> int:
     """Score and print (text or JSON)."""
     from ghap_jax.metrics import lpips_available
@@ -68,11 +86,12 @@ def run(args: argparse.Namespace) -> int:
     scene = read_scene(args.scene)
     views = _views_of(args)
     scores = score_report(scene, views, background=args.background)
+    families = _families(scene, args)
     report = {"scene": str(args.scene),
               "reference": str(args.images or args.reference),
               "views": len(views), "resolution": [views.cameras[0].width,
                                                   views.cameras[0].height],
-              "background": list(args.background), "scores": scores,
+              "background": list(args.background), "scores": scores, **families,
               "lpips_available": lpips_available(),
               "seconds": round(time.perf_counter() - t0, 3)}
     if args.json:

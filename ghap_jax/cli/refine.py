@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 
 from ghap_jax.cli import _views
-from ghap_jax.cli._common import add_force, check_output, positive_int, read_scene
+from ghap_jax.cli._common import (UsageError, add_force, check_output, positive_int,
+                                  read_scene)
 
 
 def add_parser(subparsers) -> None:
@@ -28,6 +29,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--steps", type=int, default=_views.DEFAULT_STEPS,
                         help=f"optimisation steps (default {_views.DEFAULT_STEPS})")
     _views.add_view_options(parser, training=True)
+    _views.add_cameras_option(parser)
     add_force(parser)
     parser.set_defaults(run=run)
 
@@ -36,15 +38,17 @@ def run(args: argparse.Namespace) -> int:
     """Refine, write atomically, print the before/after scores."""
     inp, out = Path(args.input), Path(args.output)
     check_output(inp, out, args.force)
+    if args.cameras and not args.teacher:
+        raise UsageError("--cameras goes with --teacher (--images has its cameras)")
     config = _views.refine_config(args, args.steps)
     t0 = time.perf_counter()
     scene = read_scene(args.input)
     teacher = read_scene(args.teacher) if args.teacher else None
-    train, heldout = _views.targets(args, teacher)
+    targets = _views.targets(args, teacher)
     t_targets = time.perf_counter() - t0
-    refined, _, fields = _views.refine_stage(scene, train, heldout, args, config)
+    refined, _, fields = _views.refine_stage(scene, targets, args, config)
     summary = (f"{inp} -> {out}: {scene.count:,} Gaussians refined for {args.steps} steps on "
-               f"{len(train)} {'images' if args.images else 'teacher'} views in "
+               f"{fields['train_views']} {'images' if args.images else 'teacher'} views in "
                f"{fields['refine_seconds']:.1f} s")
     return _views.write_refined(args, refined, out, t0, summary, count=scene.count,
                                 targets_seconds=round(t_targets, 3), **fields)

@@ -1,0 +1,123 @@
+"""Teacher targets and scoring sets for `compact`, `refine` and `eval` (issue 10).
+
+`teacher_targets` renders the full scene (the teacher) from a training rig, a same-family
+held-out rig, a validation rig (early stopping) and the cross-family scoring rigs, either
+data-free (`rigs.sample_rig`, `rigs.cross_family_rig`) or from the user's cameras
+(`rigs.camera_rig`, `rigs.camera_cross_family_rig`; no orbit). `score_families` reports a
+scene's scores on both families, cell by cell. Nothing here prints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple, Sequence
+
+from ghap_jax import rigs
+from ghap_jax.cameras import CameraSet
+from ghap_jax.refine import Views, evaluate_groups, teacher_rig_views
+from ghap_jax.scene import Scene
+
+VALIDATION_FOVS = (22.0, 85.0)   # wider than training's: early stopping favours other framings
+VALIDATION_ZOOMS = (0.3, 1.3)
+
+
+@dataclasses.dataclass(frozen=True)
+class TargetConfig:
+    """How many views of each kind, at which size (frozen, hashable).
+
+    Attributes:
+      views: data-free training views (with cameras: jittered poses added, default as many
+        as training cameras).
+      heldout: same-family held-out views (data-free; with cameras: every 8th camera).
+      validation: validation views for early stopping (0: none).
+      per_cell: cross-family views per (size, framing) cell (with cameras: novel poses).
+      resolution: reference image side (data-free) / longest side cap (with cameras) in px
+        before `downscale`; with cameras the cap is 2x `resolution`.
+      downscale: integer shrink factor of every image.
+      seed: rig seed (training rig `seed`, held-out `seed + 1`, validation `seed + 7`;
+        the cross-family rig uses its own seed 1000 so every run scores on the same views).
+    """
+
+    views: int = 48
+    heldout: int = 12
+    validation: int = 8
+    per_cell: int = 4
+    resolution: int = 256
+    downscale: int = 1
+    seed: int = 0
+
+
+class Targets(NamedTuple):
+    """Teacher renders: `train` for fitting, the rest never trained on.
+
+    Attributes:
+      train: training views, one `Views` per image size.
+      same_family: held-out views from the training rig's generator.
+      validation: early-stopping views (another family than training; may be empty).
+      cross_family: cell name ("<W>x<H>/<framing>" or "x<scale>/<heldout|novel>") -> views.
+    """
+
+    train: list[Views]
+    same_family: list[Views]
+    validation: list[Views]
+    cross_family: dict[str, list[Views]]
+
+
+def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
+                    cameras: CameraSet | None = None,
+                    background: Sequence[float] = (0.0, 0.0, 0.0),
+                    scoring_only: bool = False) -> Targets:
+    """Render the teacher from every rig a compaction is trained and scored on.
+
+    Args:
+      teacher: the full scene.
+      config: counts and sizes.
+      cameras: the scene's cameras (INRIA cameras.json, COLMAP, NeRF), or None (data-free).
+      background: (3,) RGB.
+      scoring_only: render only the held-out and cross-family rigs (`eval`); `train` and
+        `validation` are then empty.
+    """
+    render = lambda rig: teacher_rig_views(teacher, rig, background=background)  # noqa: E731
+    skip = lambda rig: [] if scoring_only or not len(rig) else render(rig)  # noqa: E731
+    res = max(8, config.resolution // config.downscale)
+    if cameras is None:
+        cfg = rigs.RigConfig(resolution=res)
+        train = rigs.sample_rig(teacher, config.views, cfg, seed=config.seed)
+        same = rigs.sample_rig(teacher, config.heldout, cfg, seed=config.seed + 1)
+        val_cfg = dataclasses.replace(cfg, fov_range_deg=VALIDATION_FOVS,
+                                      zoom_range=VALIDATION_ZOOMS)
+        val = rigs.sample_rig(teacher, config.validation, val_cfg, seed=config.seed + 7)
+        cross = rigs.cross_family_rig(teacher, config.per_cell, res)
+    else:
+        cap = 2 * config.resolution
+        train, same = rigs.camera_rig(cameras, max_side=cap, downscale=config.downscale,
+                                      seed=config.seed)
+        between = rigs.between_poses(list(train.cameras), config.validation,
+                                     seed=config.seed + 7)
+        val = CameraSet(tuple(between), tuple(f"val_{i:02d}" for i in range(len(between))))
+        cross = rigs.camera_cross_family_rig(cameras, max_side=cap,
+                                             downscale=config.downscale,
+                                             novel=config.per_cell * 2)
+    return Targets(train=skip(train), same_family=render(same) if len(same) else [],
+                   validation=skip(val),
+                   cross_family={k: render(v) for k, v in cross.items()})
+
+
+def score_families(scene: Scene, targets: Targets, *,
+                   background: Sequence[float] = (0.0, 0.0, 0.0),
+                   with_lpips: bool = False) -> dict[str, Any]:
+    """{"same_family": scores, "cross_family": {cell: scores}, "cross_family_mean": scores,
+    "cross_family_min_psnr": float}: the scene scored on both families (plain dicts)."""
+    def scores(groups):
+        return evaluate_groups(scene, groups, background=background,
+                               with_lpips=with_lpips).as_dict()
+
+    cells = {k: scores(v) for k, v in targets.cross_family.items()}
+    every = [v for groups in targets.cross_family.values() for v in groups]
+    out: dict[str, Any] = {"same_family": scores(targets.same_family)
+                           if targets.same_family else None,
+                           "cross_family": cells,
+                           "cross_family_mean": scores(every) if every else None,
+                           "cross_family_min_psnr": min((c["psnr"] for c in cells.values()),
+                                                        default=None)}
+    return out

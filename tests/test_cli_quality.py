@@ -1,0 +1,62 @@
+"""`compact`/`eval` with the scene's cameras, an INRIA output folder as input, and both
+families of scores in --json (issue 10)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from ghap_jax import cli
+from ghap_jax.cameras import save_inria_cameras
+from ghap_jax.io import read_scene, write_scene
+
+try:
+    from tests.test_rigs import _inside_cameras, _shell_scene
+except ImportError:  # tests/ on sys.path instead of the repository root
+    from test_rigs import _inside_cameras, _shell_scene
+
+
+def run(*argv):
+    return cli.main([str(a) for a in argv])
+
+
+def test_compact_an_inria_output_folder_scores_both_families(tmp_path, capsys):
+    folder = tmp_path / "trained"
+    for it in (7000, 30000):
+        (folder / "point_cloud" / f"iteration_{it}").mkdir(parents=True)
+    room = _shell_scene(2000)
+    write_scene(room, folder / "point_cloud" / "iteration_30000" / "point_cloud.ply")
+    write_scene(_shell_scene(100), folder / "point_cloud" / "iteration_7000" /
+                "point_cloud.ply")
+    save_inria_cameras(folder / "cameras.json", _inside_cameras(16, size=32))
+    out = tmp_path / "small.ply"
+    assert run("compact", folder, out, "--count", 300, "--steps", 30, "--resolution", 32,
+               "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["input_count"] == 2000 and read_scene(out).count == 300
+    # 16 cameras: 0 and 8 held out, 14 trained on plus 14 jittered poses
+    assert report["train_views"] == 28 and report["heldout_views"] == 2
+    cross = report["cross_family"]
+    cells = {f"x{s}/{k}" for s in ("0.5", "1", "1.5") for k in ("heldout", "novel")}
+    assert set(cross["before"]["cells"]) == set(cross["after"]["cells"]) == cells
+    assert cross["after"]["mean"]["psnr"] > cross["before"]["mean"]["psnr"]
+    assert report["after"]["psnr"] > report["before"]["psnr"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["small.ply", "trained"]
+
+
+def test_eval_json_carries_same_and_cross_family(tmp_path, capsys, donut):
+    from ghap_jax.scene import take
+
+    sub = tmp_path / "sub.ply"
+    write_scene(take(donut, np.arange(0, donut.count, 10)), sub)
+    donut_ply = tmp_path / "donut.ply"
+    write_scene(donut, donut_ply)
+    assert run("eval", sub, "--reference", donut_ply, "--orbit", 2, "--resolution", 32,
+               "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["views"] == 2 and 5 < report["same_family"]["psnr"] < 60
+    cells = report["cross_family"]["cells"]
+    assert set(cells) == {f"{w}x{h}/{f}" for w, h in ((16, 16), (32, 24), (48, 32))
+                          for f in ("tele", "wide")}
+    assert report["cross_family"]["min_psnr"] == min(c["psnr"] for c in cells.values())

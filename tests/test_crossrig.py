@@ -1,0 +1,94 @@
+"""Refinement that holds on other rigs (issue 10): mixed-size training, the anchor penalty,
+early stopping on validation views, and small end-to-end cases scored cross-family."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ghap_jax import refine as R
+from ghap_jax import rigs
+from ghap_jax.scene import take
+
+try:
+    from tests.test_rigs import _inside_cameras, _shell_scene
+except ImportError:  # tests/ on sys.path instead of the repository root
+    from test_rigs import _inside_cameras, _shell_scene
+
+C0 = 0.28209479177387814
+
+
+def _subset(scene, fraction: float, seed: int = 0):
+    idx = np.sort(np.random.default_rng(seed).choice(scene.count, int(scene.count * fraction),
+                                                     replace=False))
+    return take(scene, idx)
+
+
+def test_anchor_penalty_hand_computed():
+    start = {"sh_dc": jnp.zeros((2, 3)), "opacity_logits": jnp.zeros(2)}
+    params = {"sh_dc": jnp.array([[1.0, 0.0, 0.0], [0.0, 2.0, 2.0]]),
+              "opacity_logits": jnp.array([0.0, math.log(3.0)])}  # sigmoid: 0.5 -> 0.75
+    # colour change C0 * dc: squared norms C0^2 * 1 and C0^2 * 8, mean 4.5 C0^2;
+    # opacity change 0 and 0.25: mean of squares 0.03125
+    want = 4.5 * C0 ** 2 + 0.03125
+    assert float(R.anchor_penalty(params, start)) == pytest.approx(want, rel=1e-6)
+    assert float(R.anchor_penalty(start, start)) == 0.0
+
+
+@pytest.fixture(scope="module")
+def donut_cross(donut):
+    """A random 10% of the donut, data-free mixed-size teacher views, cross-family rigs."""
+    small = _subset(donut, 0.1)
+    cfg = rigs.RigConfig(resolution=48)
+    train = R.teacher_rig_views(donut, rigs.sample_rig(donut, 16, cfg, seed=0))
+    cross = [v for rig in rigs.cross_family_rig(donut, 2, 48, seed=1000).values()
+             for v in R.teacher_rig_views(donut, rig)]
+    return small, train, cross
+
+
+def test_mixed_size_training_improves_cross_family_score(donut_cross):
+    small, train, cross = donut_cross
+    assert len({v.images.shape[1:3] for v in train}) == 4  # four image sizes, one compile each
+    config = R.RefineConfig(steps=48, eval_every=0)
+    out, hist = R.refine_views(small, train, config, heldout=cross)
+    assert hist.traces == 4
+    before, after = hist.eval_psnr
+    assert after > before + 0.5
+    # the history's numbers are an independent evaluation of the scenes
+    assert R.evaluate_groups(out, cross).psnr == pytest.approx(after, abs=1e-4)
+    assert R.evaluate_groups(small, cross).psnr == pytest.approx(before, abs=1e-4)
+
+
+def test_validation_keeps_the_best_parameters(donut_cross):
+    small, train, cross = donut_cross
+    # a learning rate far too high makes later steps worse: early stopping must notice
+    config = R.RefineConfig(steps=24, eval_every=6, lr_opacity=2.0, lr_sh_dc=0.5)
+    out, hist = R.refine_views(small, train, config, validation=cross[:3])
+    assert list(hist.eval_steps) == [0, 6, 12, 18, 24]
+    best = int(np.argmax(hist.val_psnr))
+    assert hist.best_step == hist.eval_steps[best]
+    got = R.mean_psnr(out, cross[:3])
+    assert got == pytest.approx(hist.val_psnr.max(), abs=1e-4)
+    assert got >= hist.val_psnr[0] - 1e-6  # never worse than the start on validation
+    unkept = R.refine_views(small, train, R.RefineConfig(
+        steps=24, eval_every=6, lr_opacity=2.0, lr_sh_dc=0.5, keep_best=False),
+        validation=cross[:3])[1]
+    assert unkept.best_step == 24
+
+
+def test_inside_out_capture_refines_on_held_out_and_novel_cameras():
+    room = _shell_scene()
+    cams = _inside_cameras(24)
+    small = _subset(room, 0.15, seed=3)
+    train_rig, _ = rigs.camera_rig(cams)
+    train = R.teacher_rig_views(room, train_rig)
+    cross = rigs.camera_cross_family_rig(cams, novel=4, scales=(0.5, 1.0))
+    scored = {k: R.teacher_rig_views(room, v) for k, v in cross.items()}
+    out, _ = R.refine_views(small, train, R.RefineConfig(steps=40, eval_every=0))
+    for name, views in scored.items():
+        before = R.evaluate_groups(small, views).psnr
+        after = R.evaluate_groups(out, views).psnr
+        assert after > before + 0.5, name
