@@ -20,13 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT / ".." / "shared" / "data"
-SCENES = {
-    "biker": DATA / "3dgs_playcanvas_biker" / "biker_decoded_inria_sh0.ply",
-    "donut": DATA / "3dgs_v3dg_donut" / "fused.ply",
-    "sh3": DATA / "3dgs_small_sh3_9k" / "point_cloud.ply",
-}
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_quality import SCENES  # noqa: E402  (the same scene files)
 
 
 def variants():

@@ -502,6 +502,19 @@ def robust_centre_extent(means: Array, quantile: float = 0.9) -> tuple[np.ndarra
     return centre, fill, max(guard, fill)
 
 
+def framing_distance(radius: float, guard: float, fov_deg: float,
+                     near: float = NEAR_PLANE) -> tuple[float, float]:
+    """(distance, half field of view in radians) at which a sphere of `radius` fills the
+    smaller image side at `fov_deg`; where a sphere of `guard` would then come closer than
+    1.5 * `near`, the camera moves back to guard + 1.5 * near and the view narrows."""
+    half = math.radians(fov_deg) / 2.0
+    dist = radius / math.sin(half)
+    if dist - guard < 1.5 * near:
+        dist = guard + 1.5 * near
+        half = math.asin(min(radius / dist, 0.999))
+    return dist, half
+
+
 def orbit_cameras(scene_or_means: Any, n: int, width: int, height: int, seed: int = 0, *,
                   fov_deg: float = 50.0, up: Sequence[float] = (0.0, -1.0, 0.0),
                   quantile: float = 0.95, margin: float = 1.1,
@@ -528,12 +541,7 @@ def orbit_cameras(scene_or_means: Any, n: int, width: int, height: int, seed: in
     """
     means = getattr(scene_or_means, "means", scene_or_means)
     centre, r_fill, r_guard = robust_centre_extent(means, quantile)
-    r_fill *= margin
-    half = math.radians(fov_deg) / 2.0
-    dist = r_fill / math.sin(half)
-    if dist - r_guard < 1.5 * near:
-        dist = r_guard + 1.5 * near
-        half = math.asin(min(r_fill / dist, 0.999))
+    dist, half = framing_distance(r_fill * margin, r_guard, fov_deg, near)
     focal = 0.5 * min(width, height) / math.tan(half)
     rng = np.random.default_rng(seed)
     q = rng.normal(size=4)

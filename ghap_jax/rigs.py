@@ -27,8 +27,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ghap_jax.cameras import (NEAR_PLANE, Camera, CameraFormatError, CameraSet, look_at,
-                              make_camera, resize, robust_centre_extent)
+from ghap_jax.cameras import (NEAR_PLANE, Camera, CameraFormatError, CameraSet,
+                              framing_distance, look_at, make_camera, resize,
+                              robust_centre_extent)
 
 Array = Any
 
@@ -99,11 +100,7 @@ def _framed_camera(target: np.ndarray, direction: np.ndarray, radius: float, gua
     """A camera on `target + d * direction` looking at `target` so that a sphere of `radius`
     fills the smaller image side at `fov_deg`; moved back (and narrowed) where a sphere of
     `guard` around the target would reach the near plane."""
-    half = math.radians(fov_deg) / 2.0
-    dist = radius / math.sin(half)
-    if dist - guard < 1.5 * near:
-        dist = guard + 1.5 * near
-        half = math.asin(min(radius / dist, 0.999))
+    dist, half = framing_distance(radius, guard, fov_deg, near)
     focal = 0.5 * min(width, height) / math.tan(half)
     R, t = look_at(target + dist * direction, target, up)
     return make_camera(R, t, focal, focal, width, height)

@@ -10,7 +10,7 @@ scene's scores on both families, cell by cell. Nothing here prints.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 from ghap_jax import rigs
 from ghap_jax.cameras import CameraSet
@@ -66,7 +66,8 @@ class Targets(NamedTuple):
 def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
                     cameras: CameraSet | None = None,
                     background: Sequence[float] = (0.0, 0.0, 0.0),
-                    scoring_only: bool = False) -> Targets:
+                    scoring_only: bool = False,
+                    progress: Callable[[int, int], None] | None = None) -> Targets:
     """Render the teacher from every rig a compaction is trained and scored on.
 
     Args:
@@ -76,8 +77,17 @@ def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
       background: (3,) RGB.
       scoring_only: render only the held-out and cross-family rigs (`eval`); `train` and
         `validation` are then empty.
+      progress: called as progress(views rendered, views to render) after each rig.
     """
-    render = lambda rig: teacher_rig_views(teacher, rig, background=background)  # noqa: E731
+    done = [0, 0]
+
+    def render(rig: CameraSet) -> list[Views]:
+        views = teacher_rig_views(teacher, rig, background=background)
+        done[0] += len(rig)
+        if progress is not None:
+            progress(done[0], done[1])
+        return views
+
     skip = lambda rig: [] if scoring_only or not len(rig) else render(rig)  # noqa: E731
     res = max(8, config.resolution // config.downscale)
     if cameras is None:
@@ -98,6 +108,8 @@ def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
         cross = rigs.camera_cross_family_rig(cameras, max_side=cap,
                                              downscale=config.downscale,
                                              novel=config.per_cell * 2)
+    done[1] = (0 if scoring_only else len(train) + len(val)) + len(same) + sum(
+        len(v) for v in cross.values())
     return Targets(train=skip(train), same_family=render(same) if len(same) else [],
                    validation=skip(val),
                    cross_family={k: render(v) for k, v in cross.items()})

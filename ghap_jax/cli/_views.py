@@ -14,6 +14,7 @@ from ghap_jax.cli._common import (
     parse_rgb,
     positive_int,
     print_json,
+    progress_bar,
     tqdm_bar,
     write_scene,
 )
@@ -104,8 +105,9 @@ def targets(args: argparse.Namespace, teacher):
                                   heldout=args.heldout)
         return Targets(train=[train], same_family=[held], validation=[], cross_family={})
     cameras = load_cameras(args.cameras) if getattr(args, "cameras", None) else None
-    return teacher_targets(teacher, target_config(args, args.views), cameras=cameras,
-                           background=args.background)
+    with progress_bar("view", "teacher views") as progress:
+        return teacher_targets(teacher, target_config(args, args.views), cameras=cameras,
+                               background=args.background, progress=progress)
 
 
 def refine_config(args: argparse.Namespace, steps: int):
