@@ -8,7 +8,8 @@ import time
 from pathlib import Path
 
 from ghap_jax.cli import _views, options
-from ghap_jax.cli._common import add_force, check_output, positive_int, read_scene
+from ghap_jax.cli._common import (UsageError, add_force, check_output, positive_int,
+                                  read_scene)
 from ghap_jax.cli.reduce import reduce_scene
 
 
@@ -40,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
     inp = _views.resolve_input(args)
     options.check_amount(args)
     check_output(inp, out, args.force)
+    if args.images and args.cameras:
+        raise UsageError("--cameras goes with teacher targets (--images has its cameras)")
     config = options.reduce_config(args)
     refine_config = _views.refine_config(args, args.steps)
     t0 = time.perf_counter()
