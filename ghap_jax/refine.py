@@ -725,5 +725,6 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
                             eval_psnr=np.asarray(eval_psnr, np.float64), seconds=seconds,
                             prepare_seconds=prepare_seconds, traces=_TRACES[0] - traces0,
                             val_psnr=np.asarray(val_psnr, np.float64),
-                            best_step=int(best["step"]) if valid_g else config.steps)
+                            best_step=(int(best["step"]) if valid_g and config.keep_best
+                                       else config.steps))
     return current(chosen), history
