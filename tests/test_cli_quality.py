@@ -45,14 +45,14 @@ def test_compact_an_inria_output_folder_scores_both_families(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["small.ply", "trained"]
 
 
-def test_eval_json_carries_same_and_cross_family(tmp_path, capsys, donut):
+def test_eval_json_carries_same_and_cross_family(tmp_path, capsys, sh3):
     from ghap_jax.scene import take
 
     sub = tmp_path / "sub.ply"
-    write_scene(take(donut, np.arange(0, donut.count, 10)), sub)
-    donut_ply = tmp_path / "donut.ply"
-    write_scene(donut, donut_ply)
-    assert run("eval", sub, "--reference", donut_ply, "--orbit", 2, "--resolution", 32,
+    write_scene(take(sh3, np.arange(0, sh3.count, 10)), sub)
+    reference = tmp_path / "sh3.ply"
+    write_scene(sh3, reference)
+    assert run("eval", sub, "--reference", reference, "--orbit", 2, "--resolution", 32,
                "--json") == 0
     report = json.loads(capsys.readouterr().out)
     assert report["views"] == 2 and 5 < report["same_family"]["psnr"] < 60
