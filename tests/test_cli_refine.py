@@ -116,7 +116,7 @@ def test_interrupt_leaves_no_output(tmp_path, sub_ply, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(refine_mod, "refine", interrupted)
+    monkeypatch.setattr(refine_mod, "refine_views", interrupted)  # what the CLI calls
     out = tmp_path / "o.ply"
     assert run("refine", sub_ply, out, "--teacher", DONUT, "--views", 2, "--steps", 2,
                *SMALL) == 130
