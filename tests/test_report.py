@@ -166,8 +166,10 @@ def test_chromium_shows_every_image(report, tmp_path):
 
     shot = tmp_path / "shot.png"
     height = int(max(top + h for *_, top, _, h in boxes)) + 40
-    _chromium(f"--screenshot={shot}", f"--window-size=1000,{height}", page.as_uri(),
-              user_data=tmp_path / "profile2")
+    # The virtual-time budget lets every image decode before the capture: in a loaded CI
+    # run one image was captured still blank.
+    _chromium(f"--screenshot={shot}", f"--window-size=1000,{height}",
+              "--virtual-time-budget=10000", page.as_uri(), user_data=tmp_path / "profile2")
     pixels = np.asarray(Image.open(shot).convert("RGB"), np.float64)
     scale = pixels.shape[1] / 1000  # device pixels per CSS pixel
     for w, h, left, top, bw, bh in boxes:
