@@ -158,18 +158,20 @@ def test_chromium_shows_every_image(report, tmp_path):
     write_report(report, page)
     probed = tmp_path / "probed.html"
     probed.write_text(page.read_text().replace("</body>", _PROBE + "</body>"))
-    dom = _chromium("--dump-dom", probed.as_uri(), user_data=tmp_path / "profile1")
+    # Both runs share one window, so the boxes measured in the first are where the second
+    # draws: with Chromium's default window the page laid out narrower than the screenshot's
+    # and a CI run looked for an image in the wrong place. The virtual-time budget lets every
+    # image decode before the capture.
+    window = ("--window-size=1000,3000", "--virtual-time-budget=10000")
+    dom = _chromium("--dump-dom", *window, probed.as_uri(), user_data=tmp_path / "profile1")
     boxes = json.loads(re.search(r'<pre id="probe">(.*?)</pre>', dom, re.S).group(1))
     expected = [(48, 36)] * 9
     sizes = [(w, h) for w, h, *_ in boxes]
     assert len(boxes) == 19 and sizes[1:] == expected * 2 and min(sizes[0]) > 100  # plot
+    assert max(top + h for *_, top, _, h in boxes) < 3000  # every image inside the window
 
     shot = tmp_path / "shot.png"
-    height = int(max(top + h for *_, top, _, h in boxes)) + 40
-    # The virtual-time budget lets every image decode before the capture: in a loaded CI
-    # run one image was captured still blank.
-    _chromium(f"--screenshot={shot}", f"--window-size=1000,{height}",
-              "--virtual-time-budget=10000", page.as_uri(), user_data=tmp_path / "profile2")
+    _chromium(f"--screenshot={shot}", *window, probed.as_uri(), user_data=tmp_path / "profile2")
     pixels = np.asarray(Image.open(shot).convert("RGB"), np.float64)
     scale = pixels.shape[1] / 1000  # device pixels per CSS pixel
     for w, h, left, top, bw, bh in boxes:
