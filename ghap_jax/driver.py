@@ -27,11 +27,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import partition
-from ghap_jax.functional import BlockStats, pad_blocks, reduce_rows_jit
+from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
 from ghap_jax.io._common import check_on_invalid, fail
 from ghap_jax.io.ply import vertex_memmap
 from ghap_jax.plan import Allocation, Plan, ReduceConfig, block_quotas, make_plan
+from ghap_jax.programs import batch_program
 from ghap_jax.scene import Scene
 from ghap_jax.sinks import MemorySink, ply_sink
 from ghap_jax.sources import CHUNK_ROWS, MemorySource, PlyMapSource
@@ -244,16 +245,20 @@ def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan
     keys = np.asarray(_block_keys(config.seed, num_blocks))
     settings = config.solve_settings
     starts = range(0, num_blocks, b)
+    program = None
 
     def launch(start: int):
         """Gather a batch on the host and start its program (the last batch is padded with
         block 0, whose results are dropped)."""
+        nonlocal program
         sel = np.arange(start, start + b)
         sel[sel >= num_blocks] = 0
         rows = source.rows(blocks.index[sel])
         args = place.put((rows, blocks.mask[sel], plan.quotas[sel].astype(np.int32),
                           keys[sel]))
-        return reduce_rows_jit(*args, m=m, settings=settings)
+        if program is None:  # every batch has the same shapes
+            program = batch_program(args, m, settings, sharded=place.blocks is not None)
+        return program(*args)
 
     sink.begin(plan.count)
     parts = []

@@ -1,0 +1,130 @@
+"""The driver's batch program, kept as a `jax.export` serialization for warm starts.
+
+With JAX's persistent compilation cache on, a new process still traces and lowers every
+jitted function before it can look its executable up, and for the reduction's batch
+program that is most of a warm start. When the cache is on (`jax_compilation_cache_dir`
+set, as the command line does), `batch_program` also keeps the exported program in
+`<cache dir>/ghap_jax_exported/`: a later process deserializes it, lowers only the small
+call wrapper, and loads the executable from the cache. The file's name hashes everything
+the program depends on (argument shapes, the static settings, the JAX version and
+backend, and the package's own source), so a stale file is never used; results are the
+same as `functional.reduce_rows_jit`'s (one StableHLO module either way).
+
+Without the cache, or with several devices (sharded batches), `batch_program` is
+`functional.reduce_rows_jit` itself.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.metadata
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+
+from ghap_jax.functional import BlockStats, reduce_rows, reduce_rows_jit
+from ghap_jax.plan import SolveSettings
+
+SUBDIR = "ghap_jax_exported"
+
+
+def export_dir() -> Path | None:
+    """`<JAX's persistent cache dir>/ghap_jax_exported`, or None when the cache is off."""
+    where = jax.config.jax_compilation_cache_dir
+    return Path(where) / SUBDIR if where else None
+
+
+@functools.lru_cache(maxsize=1)
+def _source_digest() -> str:
+    """A hash of the package's Python source: an edited solver never meets an old file."""
+    root = Path(__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def program_key(args: Any, m: int, settings: SolveSettings) -> str:
+    """The file stem of the exported batch program for `args` (host or device arrays)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    device = jax.devices()[0]
+    parts = [jax.__version__, importlib.metadata.version("jaxlib"), device.platform, getattr(device, "device_kind", ""), _source_digest(), str(tree),
+             repr([(tuple(x.shape), str(x.dtype)) for x in leaves]), str(m), repr(settings)]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:32]
+
+
+def _flat_program(tree, m: int, settings: SolveSettings, traced: list) -> Callable:
+    """reduce_rows over flat leaves (jax.export serializes no custom pytree nodes); the
+    output's structure is appended to `traced` when it is traced."""
+    def run(*leaves):
+        rows, mask, quotas, keys = jax.tree_util.tree_unflatten(tree, leaves)
+        out = reduce_rows(rows, mask, quotas, keys, m, settings)
+        traced.append(jax.tree_util.tree_structure(out))
+        return jax.tree_util.tree_leaves(out)
+    return run
+
+
+def _output_tree(args: Any):
+    """The structure of reduce_rows' output: the rows' own Scene structure (every field,
+    extras included, is carried) and the four BlockStats."""
+    return jax.tree_util.tree_structure((args[0], BlockStats(0, 0, 0, 0)))
+
+
+@functools.lru_cache(maxsize=16)
+def _load_or_export(path: str, tree, specs: tuple, m: int, settings: SolveSettings,
+                    out_tree) -> Callable | None:
+    """The jitted call of the exported program at `path`, exporting it there first if it
+    is missing. None when it cannot be written, or when the output's structure is not
+    `out_tree` (the caller then falls back to plain jit)."""
+    file = Path(path)
+    if file.is_file():
+        try:
+            return jax.jit(jax.export.deserialize(bytearray(file.read_bytes())).call)
+        except Exception:  # a truncated or foreign file: export it anew below
+            pass
+    shapes = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in specs]
+    traced: list = []
+    exported = jax.export.export(jax.jit(_flat_program(tree, m, settings, traced)))(*shapes)
+    if traced != [out_tree]:
+        return None
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = file.with_name(f".{file.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(exported.serialize())
+        os.replace(tmp, file)  # a concurrent writer's file is as complete
+    except OSError:
+        return None
+    return jax.jit(exported.call)
+
+
+def batch_program(args: Any, m: int, settings: SolveSettings,
+                  sharded: bool = False) -> Callable[..., tuple]:
+    """A callable equal to `functools.partial(reduce_rows_jit, m=m, settings=settings)`.
+
+    Args:
+      args: an example of the (rows, mask, quotas, keys) the program will be called with
+        (only shapes and dtypes are read).
+      m, settings: its static arguments.
+      sharded: whether batches are split over devices (then the plain jit is used).
+    """
+    plain = functools.partial(reduce_rows_jit, m=m, settings=settings)
+    folder = export_dir()
+    if folder is None or sharded:
+        return plain
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    specs = tuple((tuple(x.shape), jax.numpy.dtype(x.dtype)) for x in leaves)
+    out_tree = _output_tree(args)
+    call = _load_or_export(str(folder / f"{program_key(args, m, settings)}.jax"), tree,
+                           specs, m, settings, out_tree)
+    if call is None:
+        return plain
+
+    def run(rows, mask, quotas, keys):
+        flat = jax.tree_util.tree_leaves((rows, mask, quotas, keys))
+        return jax.tree_util.tree_unflatten(out_tree, call(*flat))
+
+    return run
