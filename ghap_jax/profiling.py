@@ -54,4 +54,14 @@ class CompileLog:
         return self
 
     def __exit__(self, *exc) -> None:
-        jax.monitoring.unregister_event_duration_listener(self._listen)
+        _unregister(self._listen)
+
+
+def _unregister(callback) -> None:
+    # Public from jax 0.4.38 on; the floor (0.4.36) has only the private spelling.
+    unregister = getattr(jax.monitoring, "unregister_event_duration_listener", None)
+    if unregister is None:
+        from jax._src import monitoring
+
+        unregister = monitoring._unregister_event_duration_listener_by_callback
+    unregister(callback)

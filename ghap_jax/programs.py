@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
+from jax import export  # a submodule to import by name on older jax
 
 from ghap_jax.functional import BlockStats, reduce_rows, reduce_rows_jit
 from ghap_jax.plan import SolveSettings
@@ -35,6 +36,20 @@ def export_dir() -> Path | None:
     """`<JAX's persistent cache dir>/ghap_jax_exported`, or None when the cache is off."""
     where = jax.config.jax_compilation_cache_dir
     return Path(where) / SUBDIR if where else None
+
+
+@functools.lru_cache(maxsize=1)
+def _prime_lapack() -> None:
+    """Lower a 3 x 3 eigh once, so jaxlib sets up its LAPACK kernels.
+
+    A deserialized program calls the CPU LAPACK kernels (the eigh behind scales and
+    rotations) directly, and jaxlib fills their pointers only when it lowers a linalg
+    operation itself: without this, a process that loaded the program from disk segfaulted
+    (jax 0.4.36, 0.5.0 and 0.8.2 measured here; JAX issue 29610). Lowering compiles
+    nothing.
+    """
+    if jax.default_backend() == "cpu":
+        jax.jit(jax.numpy.linalg.eigh).lower(jax.ShapeDtypeStruct((3, 3), jax.numpy.float32))
 
 
 @functools.lru_cache(maxsize=1)
@@ -83,12 +98,15 @@ def _load_or_export(path: str, tree, specs: tuple, m: int, settings: SolveSettin
     file = Path(path)
     if file.is_file():
         try:
-            return jax.jit(jax.export.deserialize(bytearray(file.read_bytes())).call)
+            loaded = export.deserialize(bytearray(file.read_bytes()))
         except Exception:  # a truncated or foreign file: export it anew below
-            pass
+            loaded = None
+        if loaded is not None:
+            _prime_lapack()
+            return jax.jit(loaded.call)
     shapes = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in specs]
     traced: list = []
-    exported = jax.export.export(jax.jit(_flat_program(tree, m, settings, traced)))(*shapes)
+    exported = export.export(jax.jit(_flat_program(tree, m, settings, traced)))(*shapes)
     if traced != [out_tree]:
         return None
     try:

@@ -12,6 +12,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from jax import export
 
 from conftest import SH3, load
 import ghap_jax as gj
@@ -61,7 +62,7 @@ def test_exported_program_gives_the_plain_jits_gaussians_and_is_reused(small, fo
     def no_export(*_, **__):
         raise AssertionError("exported again instead of loading the file")
 
-    monkeypatch.setattr(jax.export, "export", no_export)
+    monkeypatch.setattr(export, "export", no_export)
     loaded, _ = gj.reduce(small, ratio=0.1, config=dataclasses.replace(CONFIG, seed=0))
     assert _same(plain, loaded)
 
@@ -80,8 +81,10 @@ def test_a_broken_file_is_exported_again(small, folder):
     file.write_bytes(good[: len(good) // 3])  # e.g. a disk filled while writing
     programs._load_or_export.cache_clear()
     programs.batch_program(_batch_args(small), 8, settings)
-    assert len(file.read_bytes()) == len(good)
-    jax.export.deserialize(bytearray(file.read_bytes()))  # complete again
+    # written anew (its bytes differ run to run: they carry source locations), complete,
+    # and no temporary file left beside it
+    assert len(file.read_bytes()) > len(good) // 3 and list(folder.iterdir()) == [file]
+    export.deserialize(bytearray(file.read_bytes()))
 
 
 def test_an_unwritable_folder_falls_back_to_the_plain_jit(small, tmp_path, monkeypatch):

@@ -77,7 +77,7 @@ OPTIONS: tuple[Option, ...] = (
            choices=("cycle", "widest")),
     Option("--max-iters", "gmr.max_iters", "iteration cap per block (default 100)",
            positive_int),
-    Option("--tol", "gmr.rtol", "relative objective change that stops a block (default 1e-4)",
+    Option("--tol", "gmr.rtol", "relative objective change that stops a block (default 3e-3)",
            float),
     Option("--atol", "gmr.atol", "absolute tolerance", float),
     Option("--seed", "seed", "GHAP initialisation, random baseline subset, significance orbit "
