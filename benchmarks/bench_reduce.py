@@ -295,8 +295,8 @@ def main() -> None:
     header = (f"Machine: {machine()}. Measured {time.strftime('%Y-%m-%d')}; median of "
               f"{args.repeats} runs after a first (compiling) call; persistent compilation "
               "cache off for the table. Default settings (block size ≤ 256, relative "
-              "tolerance 3e-3 with the cycle stop, at most 100 rounds, moment-matched covariances, blended colour, "
-              "mass-preserving opacity).")
+              "tolerance 3e-3 with the cycle stop, at most 100 rounds, moment-matched "
+              "covariances, blended colour, mass-preserving opacity).")
     write_section("bench_reduce", render(rows, warm, cli, loops, header), args.out)
 
 
