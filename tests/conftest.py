@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -16,6 +18,21 @@ INRIA_PLYS = [BIKER, DONUT, SH3]
 
 # In-process CLI tests must not write a compilation cache into the user's home.
 os.environ.setdefault("GHAP_JAX_CACHE", "off")
+
+# One persistent XLA cache for the whole run, set up by the first process (xdist's
+# controller; its workers and every CLI subprocess inherit the variable): a program that
+# one test file compiled (a renderer at some image size, the batch program) is loaded by
+# the next instead of compiled again, although each file clears JAX's in-memory caches
+# (see _fresh_jax_caches). Only compilations over a second are stored (JAX's default).
+_OWN_XLA_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_XLA_CACHE = tempfile.mkdtemp(prefix="ghap-jax-tests-xla-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_XLA_CACHE
+
+
+def pytest_unconfigure(config):
+    if _OWN_XLA_CACHE is not None and not hasattr(config, "workerinput"):
+        shutil.rmtree(_OWN_XLA_CACHE, ignore_errors=True)
 
 
 def pytest_sessionstart(session):

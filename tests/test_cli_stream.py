@@ -81,7 +81,7 @@ def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(driver, "reduce_rows_jit", interrupted)
+    monkeypatch.setattr(driver, "batch_program", lambda *a, **k: interrupted)
     existing = tmp_path / "keep.ply"
     existing.write_bytes(b"precious")
     assert run("reduce", DONUT, tmp_path / "out.ply", "--ratio", 0.1, "--stream") == 130

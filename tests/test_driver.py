@@ -28,19 +28,21 @@ def test_few_programs_and_no_recompilation_for_seed_batch_size_or_similar_scene(
     with CompileLog() as log:
         gj.reduce(tagged, ratio=0.1, config=CONFIG)
     # The per-block keys and the batch program (the partition is built on the host on
-    # CPU, with nothing to compile); no eager operation.
-    assert log.compiled == (2 if jax.default_backend() == "cpu" else 3), dict(log.counts)
+    # CPU, with nothing to compile); no eager operation. Counted whether compiled or loaded
+    # from the test run's persistent cache (counts["compile"] has both).
+    assert log.counts["compile"] == (2 if jax.default_backend() == "cpu" else 3), dict(log.counts)
     with CompileLog() as log:
         # 64 blocks: batch sizes 64 and 100 both make one batch of 64 blocks.
         for config in (dataclasses.replace(CONFIG, seed=7),
                        dataclasses.replace(CONFIG, batch_size=100, shard=False)):
             gj.reduce(tagged, ratio=0.1, config=config)
-    assert log.compiled == 0, dict(log.counts)
+    assert log.counts["compile"] == 0, dict(log.counts)
     # 2,900 Gaussians: the same padded block shape, so only the partition is new (and
     # that is not compiled on CPU).
     with CompileLog() as log:
         gj.reduce(take(tagged, np.arange(2_900)), ratio=0.1, config=CONFIG)
-    assert log.compiled == (0 if jax.default_backend() == "cpu" else 1), dict(log.counts)
+    assert log.counts["compile"] == (0 if jax.default_backend() == "cpu" else 1), \
+        dict(log.counts)
 
 
 def test_allocation_decides_each_blocks_count_and_partition_is_reusable(tagged):

@@ -160,8 +160,9 @@ def _fail_after_first_batches(real, error):
 
 @pytest.mark.parametrize("error", [Boom, KeyboardInterrupt])
 def test_failing_solver_leaves_no_partial_output(tmp_path, monkeypatch, error):
-    monkeypatch.setattr(driver, "reduce_rows_jit",
-                        _fail_after_first_batches(driver.reduce_rows_jit, error))
+    real = driver.batch_program
+    monkeypatch.setattr(driver, "batch_program",
+                        lambda *a, **k: _fail_after_first_batches(real(*a, **k), error))
     fresh, existing = tmp_path / "fresh.ply", tmp_path / "existing.ply"
     existing.write_bytes(b"precious")
     for out in (fresh, existing):
