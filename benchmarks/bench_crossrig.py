@@ -7,6 +7,10 @@ variant's training rig, refine, then score reduce and compact on
   reference side, a narrow far lens and a wide close lens),
 every (size, framing) cell reported separately. One JSON line per (scene, variant).
 
+The reduced scene, the teacher renders and the reduced scene's scores are computed once per
+scene and kept in `--cache` (pickles; default a temporary folder), so variants cost only
+their refinement and one scoring pass.
+
   PYTHONPATH=. python benchmarks/bench_crossrig.py --scenes donut --variants orbit sampled
 """
 
@@ -16,7 +20,9 @@ import argparse
 import dataclasses
 import json
 import os
+import pickle
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,54 +33,109 @@ from bench_quality import SCENES  # noqa: E402  (the same scene files)
 
 def variants():
     """name -> (training rig kind, RefineConfig changes, use validation)."""
+    from ghap_jax.refine import RefineConfig
+
+    base = RefineConfig()
+    fast = {"lr_sh_dc": 4 * base.lr_sh_dc, "lr_sh_rest": 4 * base.lr_sh_rest,
+            "lr_opacity": 2 * base.lr_opacity}
     return {
         "orbit": ("orbit", {}, False),
         "sampled": ("sampled", {}, False),
         "sampled+anchor": ("sampled", {"anchor_weight": 1.0}, False),
         "sampled+val": ("sampled", {"eval_every": 50}, True),
         "sampled+anchor+val": ("sampled", {"anchor_weight": 1.0, "eval_every": 50}, True),
+        "sampled+lr4": ("sampled", fast, False),
+        "sampled+lr4+val": ("sampled", {**fast, "eval_every": 50}, True),
+        "sampled+lr4+anchor": ("sampled", {**fast, "anchor_weight": 1.0}, False),
+        "sampled+lr10": ("sampled", {k: 2.5 * v for k, v in fast.items()}, False),
+        "sampled+lr4+geom": ("sampled", {**fast, "train_geometry": True}, False),
     }
 
 
-def run(scene_name: str, variant: str, args) -> dict:
+def _cached(path: Path, make):
+    if path.is_file():
+        with path.open("rb") as f:
+            return pickle.load(f)
+    value = make()
+    with path.open("wb") as f:
+        pickle.dump(value, f)
+    return value
+
+
+def scene_data(scene_name: str, kind: str, args) -> dict:
+    """The reduced scene, the teacher views and the reduced scene's scores (cached)."""
     from ghap_jax import rigs
     from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
-    from ghap_jax.reduce import reduce
-    from ghap_jax.refine import (RefineConfig, evaluate_groups, refine_views,
-                                 teacher_rig_views, teacher_views)
+    from ghap_jax.driver import reduce
+    from ghap_jax.refine import evaluate_groups, teacher_rig_views, teacher_views
 
-    full = read_scene(SCENES[scene_name])
-    reduced, _ = reduce(full, ratio=args.ratio)
-    kind, changes, use_val = variants()[variant]
-    t0 = time.perf_counter()
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    tag = f"{scene_name}_r{args.ratio}_res{args.resolution}"
+    full = None
+
+    def full_scene():
+        nonlocal full
+        if full is None:
+            full = read_scene(SCENES[scene_name])
+        return full
+
+    reduced = _cached(cache / f"{tag}_reduced.pkl",
+                      lambda: reduce(full_scene(), ratio=args.ratio)[0])
     res = args.resolution
-    if kind == "orbit":
-        train = [teacher_views(full, orbit_cameras(full, args.views, res, res, seed=0).cameras)]
-        same = [teacher_views(full, orbit_cameras(full, args.heldout, res, res, seed=1).cameras)]
-    else:
+
+    def train_rigs():
+        f = full_scene()
+        if kind == "orbit":
+            return {"train": [teacher_views(f, orbit_cameras(f, args.views, res, res,
+                                                             seed=0).cameras)],
+                    "same": [teacher_views(f, orbit_cameras(f, args.heldout, res, res,
+                                                            seed=1).cameras)]}
         cfg = rigs.RigConfig(resolution=res)
-        train = teacher_rig_views(full, rigs.sample_rig(full, args.views, cfg, seed=0))
-        same = teacher_rig_views(full, rigs.sample_rig(full, args.heldout, cfg, seed=1))
-    validation = None
-    if use_val:
-        validation = teacher_rig_views(full, rigs.sample_rig(
-            full, args.heldout, rigs.RigConfig(resolution=res, fov_range_deg=(20, 85),
-                                               zoom_range=(0.3, 1.3)), seed=7))
-    cross = {k: teacher_rig_views(full, v) for k, v in
-             rigs.cross_family_rig(full, args.per_cell, res, seed=1000).items()}
-    t_teacher = time.perf_counter() - t0
+        val_cfg = rigs.RigConfig(resolution=res, fov_range_deg=(20, 85), zoom_range=(0.3, 1.3))
+        return {"train": teacher_rig_views(f, rigs.sample_rig(f, args.views, cfg, seed=0)),
+                "same": teacher_rig_views(f, rigs.sample_rig(f, args.heldout, cfg, seed=1)),
+                "validation": teacher_rig_views(f, rigs.sample_rig(f, args.heldout, val_cfg,
+                                                                   seed=7))}
+
+    t0 = time.perf_counter()
+    views = _cached(cache / f"{tag}_{kind}_v{args.views}.pkl", train_rigs)
+    cross = _cached(cache / f"{tag}_cross{args.per_cell}.pkl", lambda: {
+        k: teacher_rig_views(full_scene(), v)
+        for k, v in rigs.cross_family_rig(full_scene(), args.per_cell, res, seed=1000).items()})
+    cells = {"same-family": views["same"], **cross}
+    before = _cached(cache / f"{tag}_{kind}_v{args.views}_cross{args.per_cell}_before.pkl",
+                     lambda: {k: evaluate_groups(reduced, g).psnr for k, g in cells.items()})
+    return {"reduced": reduced, "views": views, "cells": cells, "before": before,
+            "teacher_s": time.perf_counter() - t0}
+
+
+def run(scene_name: str, variant: str, args) -> dict:
+    from ghap_jax.refine import RefineConfig, evaluate_groups, refine_views
+
+    kind, changes, use_val = variants()[variant]
+    data = scene_data(scene_name, kind, args)
     config = dataclasses.replace(RefineConfig(steps=args.steps, eval_every=0), **changes)
     t0 = time.perf_counter()
-    refined, hist = refine_views(reduced, train, config, validation=validation)
+    refined, hist = refine_views(data["reduced"], data["views"]["train"], config,
+                                 validation=data["views"].get("validation") if use_val
+                                 else None)
     t_refine = time.perf_counter() - t0
+    with (Path(args.cache) / f"{scene_name}_r{args.ratio}_res{args.resolution}_{variant}"
+          f"_s{args.steps}_refined.pkl").open("wb") as f:
+        pickle.dump(refined, f)  # for benchmarks/fig_compact.py
     row = {"scene": scene_name, "variant": variant, "ratio": args.ratio, "steps": args.steps,
-           "views": args.views, "resolution": res, "teacher_s": round(t_teacher, 1),
-           "refine_s": round(t_refine, 1), "best_step": hist.best_step, "cells": {}}
-    for name, groups in [("same-family", same), *cross.items()]:
-        b = evaluate_groups(reduced, groups).psnr
-        a = evaluate_groups(refined, groups).psnr
-        row["cells"][name] = [round(b, 3), round(a, 3)]
+           "views": args.views, "resolution": args.resolution,
+           "gaussians": int(data["reduced"].means.shape[0]),
+           "teacher_s": round(data["teacher_s"], 1), "refine_s": round(t_refine, 1),
+           "best_step": hist.best_step, "cells": {}}
+    for name, groups in data["cells"].items():
+        after = evaluate_groups(refined, groups).psnr
+        row["cells"][name] = [round(data["before"][name], 3), round(after, 3)]
+    gains = [a - b for name, (b, a) in row["cells"].items() if name != "same-family"]
+    row["cross_gain_min"], row["cross_gain_mean"] = (round(min(gains), 3),
+                                                     round(sum(gains) / len(gains), 3))
     return row
 
 
@@ -89,6 +150,8 @@ def main() -> None:
     p.add_argument("--heldout", type=int, default=12)
     p.add_argument("--per-cell", type=int, default=4)
     p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "bench_crossrig"),
+                   help="folder keeping the reduced scenes and teacher renders")
     args = p.parse_args()
     print(f"# load {os.getloadavg()}", file=sys.stderr, flush=True)
     for scene in args.scenes:
