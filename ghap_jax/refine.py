@@ -348,7 +348,8 @@ def teacher_split(teacher: Scene, *, views: int, heldout: int, size: int, seed: 
 def teacher_views(teacher: Scene, cameras: Sequence[Camera], *,
                   background: Sequence[float] = (0.0, 0.0, 0.0),
                   config: splat.RenderConfig = splat.RenderConfig(),
-                  names: Sequence[str] | None = None) -> Views:
+                  names: Sequence[str] | None = None,
+                  capacities: Capacities | None = None) -> Views:
     """Renders of the full scene (the teacher), made once: data-free targets.
 
     Args:
@@ -357,37 +358,68 @@ def teacher_views(teacher: Scene, cameras: Sequence[Camera], *,
       background: (3,) RGB.
       config: renderer settings.
       names: view names (default the indices).
+      capacities: shared buffer sizes per image size (see `render_all`).
 
     Returns:
       `Views` with the teacher's images and alphas.
     """
     cameras = tuple(cameras)
-    images, alphas = render_all(teacher, cameras, background=background, config=config)
+    images, alphas = render_all(teacher, cameras, background=background, config=config,
+                                capacities=capacities)
     names = tuple(names) if names is not None else tuple(f"{i:05d}" for i in range(len(cameras)))
     return Views(images, cameras, alphas, names)
 
 
 def teacher_rig_views(teacher: Scene, rig: CameraSet, *,
                       background: Sequence[float] = (0.0, 0.0, 0.0),
-                      config: splat.RenderConfig = splat.RenderConfig()) -> list[Views]:
+                      config: splat.RenderConfig = splat.RenderConfig(),
+                      capacities: Capacities | None = None) -> list[Views]:
     """`teacher_views` of a rig that may mix image sizes: one `Views` per size."""
     return [teacher_views(teacher, g.cameras, background=background, config=config,
-                          names=g.names) for g in group_by_size(rig)]
+                          names=g.names, capacities=capacities) for g in group_by_size(rig)]
+
+
+Capacities = dict  # (width, height) -> splat.Capacity: one compiled renderer per image size
+
+
+def size_capacities(scene: Scene, cameras: Sequence[Camera],
+                    config: splat.RenderConfig = splat.RenderConfig()) -> Capacities:
+    """{(width, height): the capacity that fits `scene` in every camera of that size}.
+
+    Rigs rendered with one shared capacity per size compile one renderer per size, instead
+    of one per rig and size (the capacity is a static shape)."""
+    by_size: dict[tuple[int, int], list[Camera]] = {}
+    for cam in cameras:
+        by_size.setdefault((cam.width, cam.height), []).append(cam)
+    return {size: splat.estimate_capacity(scene, cams, config)
+            for size, cams in by_size.items()}
 
 
 def render_all(scene: Scene, cameras: Sequence[Camera], *,
                background: Sequence[float] = (0.0, 0.0, 0.0),
-               config: splat.RenderConfig = splat.RenderConfig()
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(m, H, W, 3) images and (m, H, W) alphas of `scene` from same-size cameras."""
+               config: splat.RenderConfig = splat.RenderConfig(),
+               capacities: Capacities | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(m, H, W, 3) images and (m, H, W) alphas of `scene` from same-size cameras.
+
+    Args:
+      scene, cameras, background, config: what to render.
+      capacities: buffer sizes per image size to start from (`size_capacities`); a size
+        missing from it is estimated and added, and a size that overflowed is replaced by
+        the grown capacity, so later calls with the same dict reuse the same programs.
+    """
     cameras = list(cameras)
-    capacity = splat.estimate_capacity(scene, cameras, config)
+    size = (cameras[0].width, cameras[0].height)
+    capacity = capacities.get(size) if capacities is not None else None
+    if capacity is None:
+        capacity = splat.estimate_capacity(scene, cameras, config)
     images, alphas = [], []
     for cam in cameras:
         out, capacity = splat.render_with_capacity(scene, cam, background=background,
                                                    config=config, capacity=capacity)
         images.append(np.asarray(out.image, np.float32))
         alphas.append(np.asarray(out.alpha, np.float32))
+    if capacities is not None:
+        capacities[size] = capacity
     return np.stack(images), np.stack(alphas)
 
 
@@ -437,21 +469,34 @@ def score_images(images: Array, targets: Views, *, with_lpips: bool = False) -> 
 
 def evaluate(scene: Scene, views: Views, *, background: Sequence[float] = (0.0, 0.0, 0.0),
              config: splat.RenderConfig = splat.RenderConfig(),
-             with_lpips: bool = False) -> Scores:
-    """Render `scene` from the cameras of `views` and score it against their images."""
-    images, _ = render_all(scene, views.cameras, background=background, config=config)
+             with_lpips: bool = False, capacities: Capacities | None = None) -> Scores:
+    """Render `scene` from the cameras of `views` and score it against their images
+    (`capacities`: shared buffer sizes per image size, see `render_all`)."""
+    images, _ = render_all(scene, views.cameras, background=background, config=config,
+                           capacities=capacities)
     return score_images(images, views, with_lpips=with_lpips)
 
 
 def evaluate_groups(scene: Scene, groups: "ViewGroups", *,
                     background: Sequence[float] = (0.0, 0.0, 0.0),
-                    with_lpips: bool = False) -> Scores:
-    """`evaluate` over one or more `Views` groups: every score averaged over all views."""
+                    with_lpips: bool = False,
+                    capacities: Capacities | None = None) -> Scores:
+    """`evaluate` over one or more `Views` groups: every score averaged over all views.
+
+    Groups of one image size share one capacity (one compiled renderer); `capacities`
+    (see `render_all`) carries them across calls."""
     groups = _as_groups(groups)
     if not groups:
         raise ValueError("no views to score")
-    scores = [(evaluate(scene, g, background=background, with_lpips=with_lpips), len(g))
-              for g in groups]
+    if capacities is None:
+        capacities = size_capacities(scene, [c for g in groups for c in g.cameras])
+    scores = [(evaluate(scene, g, background=background, with_lpips=with_lpips,
+                        capacities=capacities), len(g)) for g in groups]
+    return average_scores(scores, with_lpips)
+
+
+def average_scores(scores: Sequence[tuple[Scores, int]], with_lpips: bool = False) -> Scores:
+    """(scores, number of views) pairs averaged per view (non-finite values left out)."""
 
     def avg(field: str) -> float | None:
         vals = [(getattr(s, field), n) for s, n in scores]
@@ -581,10 +626,12 @@ def _as_groups(views: ViewGroups | None) -> list[Views]:
 
 
 def mean_psnr(scene: Scene, groups: ViewGroups, *,
-              background: Sequence[float] = (0.0, 0.0, 0.0)) -> float:
+              background: Sequence[float] = (0.0, 0.0, 0.0),
+              capacities: Capacities | None = None) -> float:
     """Mean PSNR over every view of one or more same-size `Views` groups."""
     groups = _as_groups(groups)
-    total = sum(evaluate(scene, g, background=background).psnr * len(g) for g in groups)
+    total = sum(evaluate(scene, g, background=background, capacities=capacities).psnr * len(g)
+                for g in groups)
     return total / max(sum(len(g) for g in groups), 1)
 
 
@@ -617,7 +664,8 @@ def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
 def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineConfig(), *,
                  heldout: ViewGroups | None = None, validation: ViewGroups | None = None,
                  key: jax.Array | None = None,
-                 progress: Callable[[int, int, float, float | None], None] | None = None
+                 progress: Callable[[int, int, float, float | None], None] | None = None,
+                 score_capacities: Capacities | None = None
                  ) -> tuple[Scene, RefineHistory]:
     """Fine-tune against target views that may come in several image sizes.
 
@@ -635,6 +683,9 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
       key: PRNG key of the view order (default `jax.random.PRNGKey(config.seed)`).
       progress: called after each step as progress(step, total, loss, last held-out PSNR
         (validation PSNR without held-out views)).
+      score_capacities: renderer capacities per image size for scoring the held-out and
+        validation views (see `render_all`; shared with the caller's scoring, so no size
+        compiles twice); default one per size estimated here.
 
     Returns:
       (refined scene, `RefineHistory`). With frozen geometry the means, log-scales,
@@ -687,6 +738,9 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
 
     eval_steps, eval_psnr, val_psnr = [], [], []
     best = {"psnr": -math.inf, "params": params, "step": 0}
+    # one renderer per scoring size for the whole run (opacities change: it may grow once)
+    score_caps = score_capacities if score_capacities is not None else size_capacities(
+        scene, [c for g in valid_g + heldout_g for c in g.cameras])
 
     def score(step: int) -> float | None:
         if not heldout_g and not valid_g:
@@ -695,13 +749,14 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
         eval_steps.append(step)
         value = None
         if valid_g:
-            v = mean_psnr(now, valid_g, background=config.background)
+            v = mean_psnr(now, valid_g, background=config.background, capacities=score_caps)
             val_psnr.append(v)
             if v > best["psnr"]:
                 best.update(psnr=v, params=params, step=step)
             value = v
         if heldout_g:
-            value = mean_psnr(now, heldout_g, background=config.background)
+            value = mean_psnr(now, heldout_g, background=config.background,
+                              capacities=score_caps)
             eval_psnr.append(value)
         return value
 

@@ -14,7 +14,8 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 from ghap_jax import rigs
 from ghap_jax.cameras import CameraSet
-from ghap_jax.refine import Views, evaluate_groups, teacher_rig_views
+from ghap_jax.refine import (Capacities, Scores, Views, average_scores, evaluate_groups,
+                             size_capacities, teacher_rig_views)
 from ghap_jax.scene import Scene
 
 VALIDATION_FOVS = (22.0, 85.0)   # wider than training's: early stopping favours other framings
@@ -80,9 +81,10 @@ def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
       progress: called as progress(views rendered, views to render) after each rig.
     """
     done = [0, 0]
+    capacities: Capacities = {}  # shared by every rig: one renderer per image size
 
     def render(rig: CameraSet) -> list[Views]:
-        views = teacher_rig_views(teacher, rig, background=background)
+        views = teacher_rig_views(teacher, rig, background=background, capacities=capacities)
         done[0] += len(rig)
         if progress is not None:
             progress(done[0], done[1])
@@ -108,28 +110,55 @@ def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
         cross = rigs.camera_cross_family_rig(cameras, max_side=cap,
                                              downscale=config.downscale,
                                              novel=config.per_cell * 2)
-    done[1] = (0 if scoring_only else len(train) + len(val)) + len(same) + sum(
-        len(v) for v in cross.values())
+    rendered = [same, *cross.values()] + ([] if scoring_only else [train, val])
+    capacities.update(size_capacities(teacher, [c for rig in rendered for c in rig.cameras]))
+    done[1] = sum(len(rig) for rig in rendered)
+    if progress is not None:
+        progress(0, done[1])
     return Targets(train=skip(train), same_family=render(same) if len(same) else [],
                    validation=skip(val),
                    cross_family={k: render(v) for k, v in cross.items()})
 
 
+def scoring_capacities(scene: Scene, targets: Targets) -> Capacities:
+    """One renderer capacity per image size of every scoring view of `targets`: pass it to
+    each `score_families` call of scenes with `scene`'s geometry (one compile per size)."""
+    groups = targets.same_family + [v for g in targets.cross_family.values() for v in g]
+    return size_capacities(scene, [c for v in groups for c in v.cameras])
+
+
 def score_families(scene: Scene, targets: Targets, *,
                    background: Sequence[float] = (0.0, 0.0, 0.0),
-                   with_lpips: bool = False) -> dict[str, Any]:
+                   with_lpips: bool = False,
+                   capacities: Capacities | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """{"same_family": scores, "cross_family": {cell: scores}, "cross_family_mean": scores,
-    "cross_family_min_psnr": float}: the scene scored on both families (plain dicts)."""
-    def scores(groups):
-        return evaluate_groups(scene, groups, background=background,
-                               with_lpips=with_lpips).as_dict()
+    "cross_family_min_psnr": float}: the scene scored on both families (plain dicts).
+
+    Every view is rendered once; `capacities` (default `scoring_capacities`) is shared by
+    all cells and updated where a render outgrew it. `progress(views scored, views to
+    score)` is called after each group of views."""
+    if capacities is None:
+        capacities = scoring_capacities(scene, targets)
+    total = sum(len(v) for v in targets.same_family) + sum(
+        len(v) for g in targets.cross_family.values() for v in g)
+    done = [0]
+
+    def scores(groups) -> Scores:
+        got = evaluate_groups(scene, groups, background=background, with_lpips=with_lpips,
+                              capacities=capacities)
+        done[0] += sum(len(v) for v in groups)
+        if progress is not None:
+            progress(done[0], total)
+        return got
 
     cells = {k: scores(v) for k, v in targets.cross_family.items()}
-    every = [v for groups in targets.cross_family.values() for v in groups]
-    out: dict[str, Any] = {"same_family": scores(targets.same_family)
-                           if targets.same_family else None,
-                           "cross_family": cells,
-                           "cross_family_mean": scores(every) if every else None,
-                           "cross_family_min_psnr": min((c["psnr"] for c in cells.values()),
-                                                        default=None)}
-    return out
+    counts = {k: sum(len(v) for v in g) for k, g in targets.cross_family.items()}
+    mean = average_scores([(cells[k], counts[k]) for k in cells], with_lpips) if cells \
+        else None
+    return {"same_family": scores(targets.same_family).as_dict()
+            if targets.same_family else None,
+            "cross_family": {k: c.as_dict() for k, c in cells.items()},
+            "cross_family_mean": mean.as_dict() if mean is not None else None,
+            "cross_family_min_psnr": min((c.as_dict()["psnr"] for c in cells.values()),
+                                         default=None)}

@@ -44,8 +44,10 @@ def donut_cross(donut):
     small = _subset(donut, 0.1)
     cfg = rigs.RigConfig(resolution=48)
     train = R.teacher_rig_views(donut, rigs.sample_rig(donut, 16, cfg, seed=0))
-    cross = [v for rig in rigs.cross_family_rig(donut, 2, 48, seed=1000).values()
-             for v in R.teacher_rig_views(donut, rig)]
+    cross_rigs = rigs.cross_family_rig(donut, 2, 48, seed=1000).values()
+    # one renderer per image size: the tele and wide cells of a size share it
+    caps = R.size_capacities(donut, [c for rig in cross_rigs for c in rig.cameras])
+    cross = [v for rig in cross_rigs for v in R.teacher_rig_views(donut, rig, capacities=caps)]
     return small, train, cross
 
 
@@ -92,3 +94,33 @@ def test_inside_out_capture_refines_on_held_out_and_novel_cameras():
         before = R.evaluate_groups(small, views).psnr
         after = R.evaluate_groups(out, views).psnr
         assert after > before + 0.1, name  # measured x0.5/heldout: 14.44 -> 14.79 dB
+
+
+def test_rigs_of_one_size_share_one_capacity_and_score_each_view_once():
+    from ghap_jax import splat
+    from ghap_jax.targets import Targets, score_families
+
+    room = _shell_scene(600)
+    cams = _inside_cameras(6, size=24).cameras
+    wide = tuple(c.replace(width=32, height=24) for c in cams[:2])
+    caps = R.size_capacities(room, cams + wide)
+    assert set(caps) == {(24, 24), (32, 24)}
+    # the shared capacity is the one that fits the most demanding camera of its size
+    needed = np.stack([np.asarray(splat._needed_jit(room, c, splat.RenderConfig()))
+                       for c in cams])
+    assert caps[(24, 24)] == splat.capacity_for(needed)
+    a, b = R.Views(*R.render_all(room, cams[:3])[:1], cams[:3]), R.Views(
+        *R.render_all(room, cams[3:])[:1], cams[3:])
+    # renders with the shared capacity equal renders with each camera's own capacity
+    shared = R.render_all(room, cams[:3], capacities=dict(caps))[0]
+    own = np.stack([np.asarray(splat.render(room, c).image) for c in cams[:3]])
+    np.testing.assert_allclose(shared, own, atol=1e-6)
+    small = _subset(room, 0.3)
+    targets = Targets(train=[], same_family=[a], validation=[],
+                      cross_family={"one": [a], "two": [b]})
+    got = score_families(small, targets)
+    # the mean over cells is the per-view mean of a fresh evaluation of all cross views
+    assert got["cross_family_mean"]["psnr"] == pytest.approx(
+        R.evaluate_groups(small, [a, b]).psnr, abs=1e-3)
+    assert got["cross_family"]["two"]["psnr"] == pytest.approx(
+        R.evaluate(small, b).psnr, abs=1e-3)

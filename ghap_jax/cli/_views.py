@@ -122,7 +122,7 @@ def refine_config(args: argparse.Namespace, steps: int):
         raise UsageError(str(err)) from None
 
 
-def _refine_with_progress(scene, targets, config):
+def _refine_with_progress(scene, targets, config, capacities=None):
     """`ghap_jax.refine.refine_views` with a step progress bar (loss, PSNR, ETA) on stderr;
     validation views (when there are any) choose the returned step."""
     from ghap_jax.refine import refine_views
@@ -136,7 +136,8 @@ def _refine_with_progress(scene, targets, config):
                                 psnr="-" if psnr is None else f"{psnr:.2f}", refresh=False)
 
         return refine_views(scene, targets.train, config, heldout=heldout,
-                            validation=targets.validation or None, progress=progress)
+                            validation=targets.validation or None, progress=progress,
+                            score_capacities=capacities)
 
 
 def _cross_report(scores: dict) -> dict:
@@ -151,14 +152,20 @@ def refine_stage(scene, targets, args, config) -> tuple:
     "cross_family" holds the scores of every cell of the cross-family rig, before and after.
     """
     from ghap_jax.metrics import lpips_available
-    from ghap_jax.targets import score_families
+    from ghap_jax.targets import score_families, scoring_capacities
 
     lp = lpips_available()
     steps = config.steps
     first = targets.train[0].cameras[0]
-    before = score_families(scene, targets, background=args.background, with_lpips=lp)
-    refined, history = _refine_with_progress(scene, targets, config)
-    after = score_families(refined, targets, background=args.background, with_lpips=lp)
+    # before and after share one renderer per scoring size (same Gaussian count)
+    caps = scoring_capacities(scene, targets)
+    with progress_bar("view", "scoring the reduced scene") as bar:
+        before = score_families(scene, targets, background=args.background, with_lpips=lp,
+                                capacities=caps, progress=bar)
+    refined, history = _refine_with_progress(scene, targets, config, caps)
+    with progress_bar("view", "scoring the refined scene") as bar:
+        after = score_families(refined, targets, background=args.background, with_lpips=lp,
+                               capacities=caps, progress=bar)
     fields = {
         "steps": steps, "train_views": sum(len(v) for v in targets.train),
         "heldout_views": sum(len(v) for v in targets.same_family),
