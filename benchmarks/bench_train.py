@@ -7,7 +7,10 @@ Stages, each in a fresh subprocess (so its peak RSS is its own), sharing checkpo
   post  post-hoc compaction of (a): GHAP to --ratio, then `refine` (frozen geometry) on the
         training photographs for steps/2 steps (what `compact --images` does).
 Test PSNR / SSIM / LPIPS on the test split, Gaussian count, wall time (compilation
-included) and peak RSS per stage go to one JSON line each (and --out/<stage>.json).
+included) and peak RSS per stage go to one JSON line each (and --out/<stage><tag>.json).
+The reduction stages take GHAP's opacity and colour rules, a pre-reduction opacity floor
+and a restarted position learning rate (--reduce-opacity, --reduce-colour, --min-opacity,
+--restart-lr; --tag names the variant's file).
 The extra stage `buffers` times --buffer-steps steps with fixed-capacity buffers (the cap's
 size, one trace) and with power-of-two buckets.
 
@@ -91,10 +94,14 @@ def run_stage(stage: str, args: argparse.Namespace) -> dict:
                                           eval_every=0))
         detail["refine_seconds"] = round(hist.seconds, 1)
     else:
+        from ghap_jax.plan import ReduceConfig
+
         state = train.load_checkpoint(out / "half.npz")
         method = "ghap" if stage == "ghap" else stage
         config = train.dataclasses.replace(config, reduce=train.ReduceAt(
-            step=half, ratio=args.ratio, method=method, seed=args.seed))
+            step=half, ratio=args.ratio, method=method, seed=args.seed,
+            config=ReduceConfig(opacity=args.reduce_opacity, colour=args.reduce_colour),
+            min_opacity=args.min_opacity, restart_lr=args.restart_lr))
         scene, state, hist = train.train(dataset, config, state=state, progress=_log(stage))
         detail = {"traces": hist.traces,
                   "reduce": [e.detail for e in hist.events if e.kind == "reduce"]}
@@ -103,7 +110,7 @@ def run_stage(stage: str, args: argparse.Namespace) -> dict:
            "steps": args.steps, "count": int(scene.count), "seconds": round(seconds, 1),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
            **_scores(scene, dataset, background), **detail}
-    (out / f"{stage}.json").write_text(json.dumps(row))
+    (out / f"{stage}{args.tag}.json").write_text(json.dumps(row))
     return row
 
 
@@ -129,6 +136,18 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--buffer-steps", type=int, default=300,
                         help="steps of each run of the buffers stage")
+    parser.add_argument("--reduce-opacity", default="union",
+                        choices=("nearest", "union", "ink", "coverage"),
+                        help="GHAP's opacity rule (ReduceConfig.opacity)")
+    parser.add_argument("--reduce-colour", default="blend", choices=("nearest", "blend"),
+                        help="GHAP's colour rule (ReduceConfig.colour)")
+    parser.add_argument("--min-opacity", type=float, default=0.0,
+                        help="drop Gaussians below this opacity before reducing "
+                             "(ReduceAt.min_opacity; every method)")
+    parser.add_argument("--restart-lr", action="store_true",
+                        help="restart the position learning-rate decay after the reduction")
+    parser.add_argument("--tag", default="",
+                        help="suffix of the stage's JSON file (variants of one stage)")
     parser.add_argument("--stages", nargs="+", choices=STAGES + EXTRA_STAGES,
                         default=list(STAGES))
     parser.add_argument("--stage", choices=STAGES + EXTRA_STAGES, help=argparse.SUPPRESS)

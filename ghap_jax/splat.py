@@ -30,6 +30,9 @@ frozen geometry `prepare` + `render_prepared` (projection and binning done once 
 the jitted step only recomputes colours and opacities, with fixed shapes, so it never
 recompiles). `contributions` / `contributions_jit` sum each Gaussian's blending weight
 alpha T over the pixels of many cameras (pruning scores such as LightGaussian's).
+For training, `render_screen_jit` also exposes the screen-space mean gradient (through a
+shift of the screen means), visibility and screen radii; `grow_capacity` enlarges a
+capacity that overflowed.
 """
 
 from __future__ import annotations
@@ -756,6 +759,60 @@ def render_jit(scene: Scene, camera: Camera, background: Array, capacity: Capaci
 _render_jit = jax.jit(render_jit, static_argnames=("capacity", "config"))
 
 
+class ScreenRender(NamedTuple):
+    """What `render_screen_jit` returns.
+
+    Attributes:
+      output: the `RenderOutput`.
+      needed: (2,) int32 intersections and chunks needed; compare with the `Capacity`.
+      visible: (n,) bool, the footprint touches at least one tile (3DGS's radii > 0).
+      radius: (n,) pixels, 3 standard deviations along the 2D covariance's major axis; 0
+        where not visible (3DGS's screen radius, used by its density control).
+    """
+
+    output: RenderOutput
+    needed: jax.Array
+    visible: jax.Array
+    radius: jax.Array
+
+
+def render_screen_jit(scene: Scene, camera: Camera, background: Array, uv_shift: Array,
+                      capacity: Capacity, config: RenderConfig = RenderConfig()
+                      ) -> ScreenRender:
+    """`render_jit` with `uv_shift` added to the screen means, and per-Gaussian visibility.
+
+    Pure and jittable (capacity, config static). The shift enters the image only through
+    the screen means, so the gradient of a loss with respect to `uv_shift` taken at zero is
+    the loss's gradient with respect to the screen means in pixels — the view-space
+    positional gradient that 3DGS's adaptive density control accumulates.
+
+    Args:
+      scene: the scene (n Gaussians).
+      camera: one camera.
+      background: (3,) background colour.
+      uv_shift: (n, 2) pixels added to the screen means (pass zeros, differentiate).
+      capacity: static buffer sizes.
+      config: renderer settings.
+
+    Returns:
+      `ScreenRender`.
+    """
+    proj = project(scene, camera, config)
+    proj = proj._replace(uv=proj.uv + uv_shift)
+    bins = bin_tiles(proj, camera, capacity, config)
+    out = composite(_features(proj, config), bins, camera, background, config)
+    *_, tiles = _tile_rects(jax.lax.stop_gradient(proj.uv), proj.extent, proj.valid,
+                            camera.width, camera.height, config.tile_size)
+    conic = jax.lax.stop_gradient(proj.conic)
+    # the conic's smaller eigenvalue is 1 / the covariance's largest variance
+    mid = 0.5 * (conic[:, 0] + conic[:, 2])
+    det = conic[:, 0] * conic[:, 2] - conic[:, 1] ** 2
+    smallest = mid - jnp.sqrt(jnp.maximum(mid * mid - det, 0.0))
+    radius = 3.0 * jax.lax.rsqrt(jnp.maximum(smallest, 1e-12))
+    visible = tiles > 0
+    return ScreenRender(out, bins.needed, visible, jnp.where(visible, radius, 0.0))
+
+
 def render(scene: Scene, camera: Camera, *, background: Array = (0.0, 0.0, 0.0),
            config: RenderConfig = RenderConfig(), capacity: Capacity | None = None,
            max_retries: int = 3) -> RenderOutput:
@@ -809,9 +866,14 @@ def _run_growing(call: Any, capacity: Capacity, config: RenderConfig,
     raise AssertionError("unreachable")
 
 
-def _grown(capacity: Capacity, needed: Array, config: RenderConfig) -> Capacity:
+def grow_capacity(capacity: Capacity, needed: Array,
+                  config: RenderConfig = RenderConfig()) -> Capacity:
+    """A capacity at least `capacity` that fits needed (2,) or (m, 2) (with headroom)."""
     return capacity_for(np.maximum(np.asarray(needed).reshape(-1, 2).max(axis=0),
                                    [capacity.intersections, capacity.chunks]), config)
+
+
+_grown = grow_capacity  # the internal name its callers here use
 
 
 # --------------------------------------------------------------------------- contributions

@@ -65,6 +65,13 @@ class ReduceAt:
       ratio: fraction of the Gaussians alive at `step` to keep (floor).
       method: "ghap" or a baseline ("random", "opacity", "significance").
       seed: seed of the reduction (GHAP's initialisation, "random"'s draw).
+      config: GHAP's settings (its seed is replaced by `seed`).
+      min_opacity: before reducing, drop Gaussians whose opacity is below this (e.g. those
+        still near the value of an opacity reset); the count (or ratio of the alive
+        Gaussians) is kept, and at least that many of the most opaque always stay.
+      restart_lr: after the reduction the position learning rate decays again from
+        `lr_means_init` to `lr_means_final` over the remaining steps (merged Gaussians
+        need to move further than the decayed rate allows).
     """
 
     step: int
@@ -72,6 +79,9 @@ class ReduceAt:
     ratio: float | None = None
     method: str = "ghap"
     seed: int = 0
+    config: ReduceConfig = ReduceConfig()
+    min_opacity: float = 0.0
+    restart_lr: bool = False
 
     def __post_init__(self) -> None:
         if (self.count is None) == (self.ratio is None):
@@ -84,6 +94,8 @@ class ReduceAt:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.step < 1:
             raise ValueError(f"reduce step must be >= 1, got {self.step}")
+        if not 0.0 <= self.min_opacity < 1.0:
+            raise ValueError(f"min_opacity must be in [0, 1), got {self.min_opacity}")
 
     def target(self, n: int) -> int:
         """Number of Gaussians to keep out of n."""
@@ -183,8 +195,12 @@ def schedule(config: TrainConfig) -> Schedule:
 
 
 def position_lr(step: int, config: TrainConfig, extent: float) -> float:
-    """Exponential (log-linear) decay from lr_means_init to lr_means_final, x extent."""
-    t = min(max(step / max(config.steps, 1), 0.0), 1.0)
+    """Exponential (log-linear) decay from lr_means_init to lr_means_final, x extent (over
+    the steps after the reduction again when `ReduceAt.restart_lr`)."""
+    start, end = 0, config.steps
+    if config.reduce is not None and config.reduce.restart_lr and step > config.reduce.step:
+        start = config.reduce.step
+    t = min(max((step - start) / max(end - start, 1), 0.0), 1.0)
     return extent * math.exp((1 - t) * math.log(config.lr_means_init)
                              + t * math.log(config.lr_means_final))
 
@@ -220,26 +236,6 @@ def masked_scene(params: dict, active: Array, sh_weights: Array) -> Scene:
                  sh_rest=params["sh_rest"] * sh_weights[None, :, None])
 
 
-def _render_with_screen(scene: Scene, camera: Camera, background: Array, uv_shift: Array,
-                        spec: _Spec):
-    """Render with `uv_shift` (n, 2) added to the screen means, so that the gradient with
-    respect to it is the view-space positional gradient; also visibility and radii."""
-    proj = splat.project(scene, camera, spec.render)
-    proj = proj._replace(uv=proj.uv + uv_shift)
-    bins = splat.bin_tiles(proj, camera, spec.capacity, spec.render)
-    out = splat.composite(splat._features(proj, spec.render), bins, camera, background,
-                          spec.render)
-    # visible: the footprint touches a tile (the reference's radii > 0)
-    *_, tiles = splat._tile_rects(jax.lax.stop_gradient(proj.uv), proj.extent, proj.valid,
-                                  camera.width, camera.height, spec.render.tile_size)
-    conic = jax.lax.stop_gradient(proj.conic)
-    mid = 0.5 * (conic[:, 0] + conic[:, 2])
-    det = conic[:, 0] * conic[:, 2] - conic[:, 1] ** 2
-    smallest = mid - jnp.sqrt(jnp.maximum(mid * mid - det, 0.0))  # 1 / largest variance
-    radius = 3.0 * jax.lax.rsqrt(jnp.maximum(smallest, 1e-12))  # pixels
-    return out.image, (bins.needed, tiles > 0, jnp.where(tiles > 0, radius, 0.0))
-
-
 _TRACES = [0]
 
 
@@ -266,9 +262,10 @@ def train_step(params: dict, adam: dict, stats: density.DensityStats, active: Ar
     n = active.shape[0]
 
     def objective(p, shift):
-        image, aux = _render_with_screen(masked_scene(p, active, sh_weights), camera,
-                                         background, shift, spec)
-        return loss_fn(image, target, spec.dssim_weight), aux
+        out = splat.render_screen_jit(masked_scene(p, active, sh_weights), camera,
+                                      background, shift, spec.capacity, spec.render)
+        return (loss_fn(out.output.image, target, spec.dssim_weight),
+                (out.needed, out.visible, out.radius))
 
     (loss, (needed, visible, radius)), (grads, g_uv) = jax.value_and_grad(
         objective, argnums=(0, 1), has_aux=True)(params, jnp.zeros((n, 2), jnp.float32))
@@ -452,17 +449,17 @@ _ghap = jax.jit(functional.reduce, static_argnames=("count", "config"))
 
 
 def reduce_scene(scene: Scene, count: int, method: str, *, cameras: Sequence[Camera] = (),
-                 seed: int = 0) -> Scene:
+                 seed: int = 0, config: ReduceConfig = ReduceConfig()) -> Scene:
     """`scene` reduced to exactly `count` Gaussians by GHAP or a baseline.
 
     The one place the trainer calls a reducer: GHAP is `ghap_jax.functional.reduce` (the
     pure function, jitted with count static; the same scene as `gj.reduce(scene,
-    count=count, config=ReduceConfig(seed=seed))`). "significance" scores over `cameras`
-    (the training views).
+    count=count, config=dataclasses.replace(config, seed=seed))`). "significance" scores
+    over `cameras` (the training views).
     """
     if method == "ghap":
         scene = jax.tree_util.tree_map(jnp.asarray, scene)
-        return as_numpy(_ghap(scene, count, config=ReduceConfig(),
+        return as_numpy(_ghap(scene, count, config=dataclasses.replace(config, seed=seed),
                               key=jax.random.PRNGKey(seed))[0])
     return prune(scene, count=count, config=BaselineConfig(method=method, seed=seed),
                  cameras=tuple(cameras) or None)[0]
@@ -611,8 +608,8 @@ def train(dataset: Dataset, config: TrainConfig = TrainConfig(), *,
             if splat.fits(out[4], spec.capacity):
                 break
             # more intersections than the buffers hold: redo the step with grown buffers
-            spec = dataclasses.replace(spec, capacity=splat._grown(spec.capacity, out[4],
-                                                                   config.render))
+            spec = dataclasses.replace(spec, capacity=splat.grow_capacity(spec.capacity, out[4],
+                                                                         config.render))
         params, adam, stats, loss, _ = out
         state = state._replace(params=params, adam=adam, stats=stats, step=step,
                                capacity=spec.capacity)
@@ -714,9 +711,18 @@ def _apply_reduction(state: TrainState, config: TrainConfig, cameras: Sequence[C
     bucket buffers shrink to the new count)."""
     spec = config.reduce
     scene = state_scene(state)
-    count = spec.target(scene.count)
+    alive = scene.count
+    count = spec.target(alive)
+    if spec.min_opacity > 0.0:
+        logits = np.asarray(scene.opacity_logits)
+        keep = logits >= math.log(spec.min_opacity / (1 - spec.min_opacity))
+        if keep.sum() < count:  # never fewer than the target: the most opaque instead
+            keep = np.zeros(alive, bool)
+            keep[np.argsort(-logits, kind="stable")[:count]] = True
+        scene = jax.tree_util.tree_map(lambda x: np.asarray(x)[keep], scene)
     t0 = time.perf_counter()
-    reduced = reduce_scene(scene, count, spec.method, cameras=cameras, seed=spec.seed)
+    reduced = reduce_scene(scene, count, spec.method, cameras=cameras, seed=spec.seed,
+                           config=spec.config)
     seconds = time.perf_counter() - t0
     capacity = splat.estimate_capacity(reduced, cameras, config.render)
     # fixed buffers keep their size (the step is not traced again); buckets shrink to fit
@@ -724,5 +730,5 @@ def _apply_reduction(state: TrainState, config: TrainConfig, cameras: Sequence[C
     new = init_state(reduced, size, state.key, capacity)
     new = new._replace(step=state.step, reduced=True)
     events.append(Event(state.step, "reduce", count, {
-        "method": spec.method, "from": scene.count, "to": count, "seconds": round(seconds, 3)}))
+        "method": spec.method, "from": alive, "kept_opaque": scene.count, "to": count, "seconds": round(seconds, 3)}))
     return new

@@ -410,6 +410,40 @@ def test_geometry_gradients_match_finite_differences():
                      rel=3e-2, abs_tol=1e-2, labels=fields)
 
 
+def test_screen_render_gradient_radius_and_visibility():
+    # render_screen_jit: the image of render_jit, d loss / d uv_shift against central
+    # differences in pixels, radii against NumPy eigenvalues of the inverse conic
+    scene = smooth_scene(seed=4, m=8)
+    means = np.asarray(scene.means).copy()
+    means[0] = [40.0, 0.0, 4.0]  # ~200 px right of a 16 px image: touches no tile
+    scene = scene.replace(means=means)
+    cam = grad_cameras()[0]
+    cap = splat.estimate_capacity(scene, cam)
+
+    @jax.jit
+    def loss_and_grad(shift):
+        def loss(s):
+            out = splat.render_screen_jit(scene, cam, jnp.asarray(BG), s, cap, CONFIG)
+            return jnp.sum(out.output.image * WEIGHTS), out
+        return jax.value_and_grad(loss, has_aux=True)(shift)
+
+    zero = np.zeros((scene.count, 2), np.float32)
+    (_, out), g_uv = loss_and_grad(zero)
+    plain, _ = splat.render_jit(scene, cam, jnp.asarray(BG), cap, CONFIG)
+    np.testing.assert_allclose(np.asarray(out.output.image), np.asarray(plain.image), atol=1e-6)
+    for index in [(1, 0), (3, 1), (6, 0), (7, 1)]:
+        fd = _central_difference(lambda x: loss_and_grad(x)[0][0], zero, index, 0.05)
+        assert float(g_uv[index]) == pytest.approx(fd, rel=2e-2, abs=1e-3), index
+    assert float(np.abs(np.asarray(g_uv[0])).max()) == 0.0
+    visible = np.asarray(out.visible)
+    assert visible.tolist() == [False] + [True] * 7
+    conic = np.asarray(splat.project(scene, cam, CONFIG).conic, np.float64)
+    want = [3.0 * np.sqrt(np.linalg.eigvalsh(np.linalg.inv([[a, b], [b, c]])).max())
+            for a, b, c in conic[1:]]
+    np.testing.assert_allclose(np.asarray(out.radius)[1:], want, rtol=1e-4)
+    assert float(out.radius[0]) == 0.0
+
+
 # --------------------------------------------------------------------------- vmap and depth
 
 def test_vmap_over_stacked_cameras_and_depth():

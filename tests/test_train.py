@@ -113,6 +113,42 @@ def test_position_lr_decays_exponentially():
     assert train.position_lr(50, cfg, 2.0) == pytest.approx(2 * 1.6e-5)  # geometric mean
 
 
+def test_position_lr_restarts_after_the_reduction():
+    reduce = train.ReduceAt(step=40, ratio=0.5, restart_lr=True)
+    cfg = train.TrainConfig(steps=100, reduce=reduce)
+    assert train.position_lr(20, cfg, 1.0) == pytest.approx(1.6e-4 * 0.01 ** 0.2)  # no change
+    assert train.position_lr(40, cfg, 1.0) == pytest.approx(1.6e-4 * 0.01 ** 0.4)
+    assert train.position_lr(41, cfg, 1.0) == pytest.approx(1.6e-4 * 0.01 ** (1 / 60))
+    assert train.position_lr(70, cfg, 1.0) == pytest.approx(1.6e-5)  # halfway after it
+    assert train.position_lr(100, cfg, 1.0) == pytest.approx(1.6e-6)
+
+
+def test_min_opacity_drops_transparent_gaussians_before_reducing(dataset):
+    # 10 Gaussians, 4 of them at opacity 0.002 (an opacity reset that never recovered):
+    # the "opacity" baseline then only ever sees the 6 others; random keeps 3 of the 6
+    rng = np.random.default_rng(3)
+    n = 10
+    opacity = np.where(np.arange(n) % 5 < 2, 0.002, rng.uniform(0.01, 0.9, n))
+    scene = initial_scene(rng.uniform(-0.5, 0.5, (n, 3)).astype(np.float32), None,
+                          sh_degree=1)
+    scene = scene.replace(opacity_logits=np.log(opacity / (1 - opacity)).astype(np.float32))
+    state = train.init_state(scene, 16, jax.random.PRNGKey(0), splat.Capacity(4096, 64))
+    cams = dataset.train.cameras
+    for method, count in (("random", 3), ("random", 8)):
+        cfg = train.TrainConfig(steps=10, reduce=train.ReduceAt(
+            step=1, count=count, method=method, min_opacity=0.01))
+        events = []
+        out = train._apply_reduction(state, cfg, cams, events)
+        kept = 1 / (1 + np.exp(-np.asarray(out.params["opacity_logits"])[:count]))
+        assert out.count == count and events[0].detail["from"] == n
+        # fewer opaque ones than the count: the count most opaque stay instead
+        want = np.sort(opacity)[::-1][:count] if count > 6 else None
+        if want is None:
+            assert events[0].detail["kept_opaque"] == 6 and kept.min() > 0.005
+        else:
+            np.testing.assert_allclose(np.sort(kept)[::-1], want, rtol=1e-5)
+
+
 def test_initial_scene_scales_from_three_neighbours():
     pts = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
     scene = initial_scene(pts, None, sh_degree=2)
