@@ -35,7 +35,7 @@ def _lower_hull(k: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def error_driven_quotas(block_sizes: Array, sizes: Array, errors: Array, count: int,
-                        min_quota: int = 1) -> np.ndarray:
+                        min_quota: int = 1, max_quotas: Array | None = None) -> np.ndarray:
     """(B,) integer quotas, summing to `count`, that follow each block's reduction error.
 
     Args:
@@ -46,6 +46,8 @@ def error_driven_quotas(block_sizes: Array, sizes: Array, errors: Array, count: 
         whole has error 0 (added automatically at k = block size).
       count: total Gaussians to keep, min_quota * B <= count <= sum(block_sizes).
       min_quota: every non-empty block keeps at least this many (at most its size).
+      max_quotas: optional (B,) caps (e.g. the largest size measured, which bounds the
+        solver's component slots); a cap below the minimum is raised to it.
 
     Returns:
       (B,) int64 quotas. Each block starts at its minimum; the remaining count goes, one
@@ -63,8 +65,10 @@ def error_driven_quotas(block_sizes: Array, sizes: Array, errors: Array, count: 
         raise ValueError(f"sizes {sizes.shape} and errors {errors.shape} must both be "
                          f"(B={n.shape[0]}, L)")
     floor = np.minimum(n, min_quota)
-    if not floor.sum() <= count <= n.sum():
-        raise ValueError(f"count {count} outside [{floor.sum()}, {n.sum()}]")
+    cap = n if max_quotas is None else np.clip(np.asarray(max_quotas, np.int64).reshape(-1),
+                                               floor, n)
+    if not floor.sum() <= count <= cap.sum():
+        raise ValueError(f"count {count} outside [{floor.sum()}, {cap.sum()}]")
     # segments (slope, capacity, block): capacity components at that marginal decrease
     slopes, caps, owners = [], [], []
     for b in range(n.shape[0]):
@@ -81,8 +85,11 @@ def error_driven_quotas(block_sizes: Array, sizes: Array, errors: Array, count: 
         hk, he = _lower_hull(k, e)
         for j in range(len(hk) - 1):
             width = hk[j + 1] - hk[j]
+            usable = min(hk[j + 1], cap[b]) - hk[j]  # the segment's part below the cap
+            if usable <= 0:
+                break
             slopes.append((he[j] - he[j + 1]) / width)
-            caps.append(int(round(width)))
+            caps.append(int(round(usable)))
             owners.append(b)
     quotas = floor.copy()
     remaining = int(count - floor.sum())
@@ -95,3 +102,26 @@ def error_driven_quotas(block_sizes: Array, sizes: Array, errors: Array, count: 
         quotas[owners[i]] += take
         remaining -= take
     return quotas
+
+
+# Probe sizes, as multiples of a block's size-proportional quota: the allocation can move at
+# most PROBE_FACTORS[-1] times a block's share into it (the largest size measured caps it).
+PROBE_FACTORS = (0.5, 1.0, 2.0, 4.0)
+
+
+def probe_quotas(proportional: Array, block_sizes: Array,
+                 factors: tuple[float, ...] = PROBE_FACTORS) -> np.ndarray:
+    """(L, B) component counts at which to measure each block's error curve.
+
+    Args:
+      proportional: (B,) size-proportional quotas (`plan.block_quotas`).
+      block_sizes: (B,) Gaussians per block.
+      factors: the L multiples of the proportional quota.
+
+    Returns:
+      (L, B) int64 counts round(f * q_b), clipped to [min(1, n_b), n_b].
+    """
+    q = np.asarray(proportional, np.float64).reshape(1, -1)
+    n = np.asarray(block_sizes, np.int64).reshape(1, -1)
+    k = np.rint(np.asarray(factors, np.float64).reshape(-1, 1) * q).astype(np.int64)
+    return np.clip(k, np.minimum(n, 1), n)

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 
 from ghap_jax import gmr
-from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, Scene, opacities,
-                            scale_rotation_from_covariances)
+from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, Scene, covariances,
+                            opacities, scale_rotation_from_covariances)
 
 MAX_UNION_OPACITY = 0.99
 
@@ -28,6 +28,23 @@ def projected_areas(log_scales: jax.Array) -> jax.Array:
     s = jnp.exp(jnp.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
     pairs = s[:, 0] * s[:, 1] + s[:, 0] * s[:, 2] + s[:, 1] * s[:, 2]
     return (jnp.pi / 3.0) * pairs
+
+
+def overlap_ratios(means: jax.Array, covs6: jax.Array, merged_means: jax.Array,
+                   merged_covs6: jax.Array) -> jax.Array:
+    """(n,) <G_i, G_m> / <G_m, G_m> of unnormalised 3D Gaussian kernels (peak 1).
+
+    With <G_a, G_b> = (2 pi)^1.5 |S_a|^.5 |S_b|^.5 |S_a + S_b|^-.5 exp(-d^T (S_a + S_b)^-1 d
+    / 2) the ratio is 2^1.5 |S_i|^.5 |S_i + S_m|^-.5 exp(-d^T (S_i + S_m)^-1 d / 2): 1 for
+    a member equal to the merged Gaussian, its volume share for a small member at the
+    centre, falling with its distance. Shapes: (n, 3) means, (n, 6) covariances as
+    `gmr.to_sym6` (each member against its own merged Gaussian).
+    """
+    both = covs6 + merged_covs6
+    d = means - merged_means
+    mahalanobis = jnp.sum(d * gmr._sym6_matvec(gmr.sym6_inverse(both), d), -1)
+    return jnp.exp(1.5 * jnp.log(2.0) + 0.5 * gmr.sym6_logdet(covs6)
+                   - 0.5 * gmr.sym6_logdet(both) - 0.5 * mahalanobis)
 
 
 def clustering_weights(scene: Scene, weight: str, min_opacity: float = 0.0) -> jax.Array:
@@ -90,6 +107,14 @@ def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: s
         merged = jnp.clip(-jnp.expm1(cluster_sum(log_clear)), 1e-12, MAX_UNION_OPACITY)
         if opacity == "ink":
             merged = jnp.clip(cluster_sum(alpha * area) / merged_area, 1e-12, merged)
+        if opacity == "fit":
+            # the merged amplitude closest in L2 to the members' summed field, sum_i
+            # alpha_i G_i ~ alpha G_m (alpha_i <G_i, G_m> / <G_m, G_m>), at most the union
+            cluster = jnp.minimum(members, num_blocks * m - 1)
+            covs6 = gmr.to_sym6(result.covs.reshape(-1, 3, 3))
+            ratio = overlap_ratios(rows.means, gmr.to_sym6(covariances(rows)),
+                                   result.means.reshape(-1, 3)[cluster], covs6[cluster])
+            merged = jnp.clip(cluster_sum(alpha * ratio), 1e-12, merged)
         if opacity == "coverage":
             clear = cluster_sum(area * log_clear) / merged_area
             merged = jnp.clip(-jnp.expm1(clear), 1e-12, merged)

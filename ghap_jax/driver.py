@@ -15,6 +15,7 @@ in the output file.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import time
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ghap_jax import allocation as quota_rules
 from ghap_jax import partition
 from ghap_jax.functional import BlockStats, pad_blocks, reduce_rows_jit
 from ghap_jax.io import load_scene, write_scene
@@ -231,9 +233,54 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
     blocks = pad_blocks(partition.Blocks(np.asarray(blocks.index), np.asarray(blocks.mask)),
                         plan.block_size)
     seconds["partition"] = time.perf_counter() - t0
+    if config.allocation == "error" and allocation is block_quotas \
+            and plan.count >= plan.num_blocks:  # else every block can't keep one
+        t1 = time.perf_counter()
+        quotas = error_quotas(source, blocks, plan, config)
+        plan = make_plan(n, config, count=plan.count, allocation=lambda *_: quotas,
+                         depth=plan.depth)
+        seconds["allocate"] = time.perf_counter() - t1
     stats = _solve_into(source, sink, blocks, plan, config, progress, seconds)
     seconds["total"] = time.perf_counter() - t0
     return reduce_info(plan, stats, config, seconds)
+
+
+class _Discard:
+    """A sink that keeps nothing (the probing solves only need their statistics)."""
+
+    def begin(self, count: int) -> None:
+        pass
+
+    def append(self, rows: Scene) -> None:
+        pass
+
+    def finish(self) -> None:
+        pass
+
+
+def error_quotas(source: Source, blocks: partition.Blocks, plan: Plan,
+                 config: ReduceConfig) -> np.ndarray:
+    """(B,) quotas following the error that reducing each block causes.
+
+    Every block is solved at `allocation.probe_quotas` sizes (multiples of its
+    size-proportional quota) with ink clustering weights, so each block's objective is
+    sum_i alpha_i A_i c_i: the cost c_i (relative to the block's Gaussian size) weighted by
+    the Gaussian's opacity x projected area, comparable between blocks of small and large
+    Gaussians. `allocation.error_driven_quotas` then shares `plan.count` by the marginal
+    decrease of those curves, capped at the largest probed size.
+    """
+    sizes = np.asarray(blocks.mask).sum(axis=1)
+    probes = quota_rules.probe_quotas(plan.quotas, sizes)
+    probe_config = dataclasses.replace(config, weight="ink")
+    errors = []
+    for k in probes:
+        probe = make_plan(plan.input_count, probe_config, count=int(k.sum()),
+                          allocation=lambda *_, k=k: k, depth=plan.depth)
+        stats = _solve_into(source, _Discard(), blocks, probe, probe_config, None, {
+            "solve": 0.0, "assemble": 0.0})
+        errors.append(np.asarray(stats.objective, np.float64))
+    return quota_rules.error_driven_quotas(sizes, probes.T, np.stack(errors, 1), plan.count,
+                                           max_quotas=probes.max(axis=0))
 
 
 def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan,

@@ -38,7 +38,9 @@ class ReduceConfig:
         cluster's ink (opacity x mean projected area, see `weight`): sum(alpha_i A_i) / A,
         A the merged Gaussian's area; "coverage" lets each member's transmittance act on
         its share of the merged area, 1 - prod(1 - alpha_i)^(A_i / A) (union when the
-        members are stacked, ink when they lie side by side). Neither exceeds union.
+        members are stacked, ink when they lie side by side); "fit" takes the amplitude
+        whose merged field is closest in L2 to the members' summed fields (3D kernels,
+        `appearance.overlap_ratios`). None exceeds union.
       weight: the clustering weight of each Gaussian, which weights the barycentres and
         the blended colour: "opacity" (the paper) or "ink", opacity x mean projected area
         A = pi/3 (s1 s2 + s1 s3 + s2 s3) of its 1-sigma ellipsoid.
@@ -52,6 +54,12 @@ class ReduceConfig:
         (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
         1e-7 of the largest eigenvalue always applies.
       min_weight: floor on clustering weights so fully transparent Gaussians still count.
+      allocation: how the kept count is shared between the KD blocks by the host driver:
+        "size" in proportion to their Gaussians (`block_quotas`); "error" by the error
+        that reducing each block causes (`allocation.error_driven_quotas` on error curves
+        measured by solving every block at a few sizes, in units of the Gaussians' ink,
+        so large soft Gaussians are merged less than dense small ones). A pure
+        `functional.reduce` always uses "size" (its quotas fix its static shapes).
       shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
         XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
@@ -59,7 +67,7 @@ class ReduceConfig:
     gmr: gmr.GMRConfig = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0)
     partition: partition.PartitionConfig = partition.PartitionConfig()
     colour: Literal["nearest", "blend"] = "blend"
-    opacity: Literal["nearest", "union", "ink", "coverage"] = "union"
+    opacity: Literal["nearest", "union", "ink", "coverage", "fit"] = "union"
     weight: Literal["opacity", "ink"] = "opacity"
     seed: int = 0
     batch_size: int = 256
@@ -67,15 +75,18 @@ class ReduceConfig:
     min_variance: float = 0.0
     min_weight: float = 1e-6
     shard: bool = True
+    allocation: Literal["size", "error"] = "size"
 
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
             raise ValueError(f"colour must be 'nearest' or 'blend', got {self.colour!r}")
-        if self.opacity not in ("nearest", "union", "ink", "coverage"):
-            raise ValueError("opacity must be 'nearest', 'union', 'ink' or 'coverage', "
+        if self.opacity not in ("nearest", "union", "ink", "coverage", "fit"):
+            raise ValueError("opacity must be 'nearest', 'union', 'ink', 'coverage' or 'fit', "
                              f"got {self.opacity!r}")
         if self.weight not in ("opacity", "ink"):
             raise ValueError(f"weight must be 'opacity' or 'ink', got {self.weight!r}")
+        if self.allocation not in ("size", "error"):
+            raise ValueError(f"allocation must be 'size' or 'error', got {self.allocation!r}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.first_pass_iters < 1:

@@ -1,0 +1,173 @@
+"""GHAP's default reduction (and candidate rules) against splat-transform, cross-family.
+
+For each scene and kept fraction rho, every method reduces to the same count N; the result
+is rendered from `rigs.cross_family_rig` (4:3 images at --scales x --resolution, a narrow
+far and a wide close lens) and scored per cell (PSNR, SSIM) against the full scene's
+renders. splat-transform `-d N` and `--decimate-adaptive N` (3.7.0, `-g cpu`) outputs and
+the teacher renders are cached under --cache, and every finished row is appended to
+--out (JSON lines), so an interrupted run resumes where it stopped.
+
+  PYTHONPATH=. nice -n 19 python benchmarks/bench_vs_splat.py --scenes sh3 donut biker \
+      --ratios 0.05 0.1 0.2 --methods ghap st-d st-adaptive [--table]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_quality import SCENES  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SPLAT_TRANSFORM = ROOT / ".ci" / "node" / "node_modules" / ".bin" / "splat-transform"
+MAIN_TOOL = Path("/work/main/.ci/node/node_modules/.bin/splat-transform")
+ST_FLAGS = {"st-d": "-d", "st-adaptive": "--decimate-adaptive"}
+
+
+def ghap_methods() -> dict[str, Callable]:
+    """Name -> fn(scene, count) -> Scene: the default and the candidate rules."""
+    from ghap_jax import ReduceConfig, reduce
+
+    base = ReduceConfig()
+
+    def with_config(**changes):
+        cfg = dataclasses.replace(base, **changes)
+        return lambda scene, count: reduce(scene, count=count, config=cfg)[0]
+
+    methods = {"ghap": with_config()}
+    for name in ("size", "error"):
+        if "allocation" in {f.name for f in dataclasses.fields(ReduceConfig)}:
+            methods[f"ghap-alloc-{name}"] = with_config(allocation=name)
+    methods["ghap-fit"] = with_config(opacity="fit")
+    methods["ghap-ink-opacity"] = with_config(opacity="ink")
+    if "ghap-alloc-error" in methods:
+        methods["ghap-error-fit"] = with_config(allocation="error", opacity="fit")
+        methods["ghap-error-ink"] = with_config(allocation="error", opacity="ink")
+    return methods
+
+
+def splat_transform_tool() -> Path:
+    return SPLAT_TRANSFORM if SPLAT_TRANSFORM.is_file() else MAIN_TOOL
+
+
+def splat_transform(path: Path, count: int, flag: str, cache: Path):
+    """splat-transform's reduction of `path` to `count`, cached as a .ply."""
+    from ghap_jax.io import read_scene
+
+    out = cache / f"{path.parent.name}_{flag.strip('-')}_{count}.ply"
+    if not out.is_file():
+        tmp = out.with_suffix(".tmp.ply")
+        subprocess.run(["nice", "-n", "19", str(splat_transform_tool()), "-g", "cpu", "-w",
+                        "-q", str(path), flag, str(count), str(tmp)], check=True,
+                       stdout=subprocess.DEVNULL)
+        tmp.rename(out)
+    return read_scene(out)
+
+
+def teacher(full, name: str, args, cache: Path) -> dict:
+    """{cell: [Views]} of the full scene on the cross-family rig (renders cached)."""
+    from ghap_jax.refine import Views, teacher_rig_views
+    from ghap_jax.rigs import cross_family_rig
+
+    rig = cross_family_rig(full, args.per_cell, args.resolution, seed=args.seed,
+                           scales=tuple(args.scales))
+    out = {}
+    for cell, cams in rig.items():
+        file = cache / f"teacher_{name}_{cell.replace('/', '_')}_{args.per_cell}_{args.seed}.npz"
+        views = teacher_rig_views(full, cams) if not file.is_file() else None
+        if views is None:
+            data = np.load(file)
+            from ghap_jax.rigs import group_by_size
+            groups = group_by_size(cams)
+            views = [Views(images=data[f"images{i}"], cameras=g.cameras, alphas=data[f"alphas{i}"],
+                           names=g.names) for i, g in enumerate(groups)]
+        else:
+            np.savez(file, **{f"images{i}": v.images for i, v in enumerate(views)},
+                     **{f"alphas{i}": v.alphas for i, v in enumerate(views)})
+        out[cell] = views
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--scenes", nargs="+", default=["sh3", "donut", "biker"], choices=list(SCENES))
+    p.add_argument("--ratios", type=float, nargs="+", default=[0.05, 0.1, 0.2])
+    p.add_argument("--methods", nargs="+", default=["ghap", *ST_FLAGS])
+    p.add_argument("--per-cell", type=int, default=3)
+    p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--scales", type=float, nargs="+", default=[1.0, 2.0])
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--cache", type=Path, default=Path("/tmp/ghap_vs_splat"))
+    p.add_argument("--out", type=Path, default=Path("/tmp/ghap_vs_splat/rows.jsonl"))
+    p.add_argument("--tag", default="", help="suffix of the method names in --out")
+    p.add_argument("--table", action="store_true", help="print the table of --out, run nothing")
+    args = p.parse_args()
+    args.cache.mkdir(parents=True, exist_ok=True)
+    if args.table:
+        print(table([json.loads(x) for x in args.out.read_text().splitlines()]))
+        return
+    from ghap_jax.io import read_scene
+    from ghap_jax.plan import target_count
+    from ghap_jax.refine import evaluate_groups
+
+    done = set()
+    if args.out.is_file():
+        done = {(r["scene"], r["ratio"], r["method"]) for r in
+                map(json.loads, args.out.read_text().splitlines())}
+    ghap = ghap_methods()
+    for name in args.scenes:
+        full = read_scene(SCENES[name])
+        views = None
+        for rho in args.ratios:
+            count = target_count(full.count, rho, None)
+            for method in args.methods:
+                label = method + args.tag
+                if (name, rho, label) in done:
+                    continue
+                views = views or teacher(full, name, args, args.cache)
+                if method in ST_FLAGS:
+                    reduced = splat_transform(SCENES[name], count, ST_FLAGS[method], args.cache)
+                else:
+                    reduced = ghap[method](full, count)
+                scores = {cell: evaluate_groups(reduced, v) for cell, v in views.items()}
+                row = {"scene": name, "ratio": rho, "method": label, "count": int(reduced.count),
+                       "psnr": {c: round(s.psnr, 3) for c, s in scores.items()},
+                       "ssim": {c: round(s.ssim, 4) for c, s in scores.items()}}
+                with args.out.open("a") as f:
+                    f.write(json.dumps(row) + "\n")
+                print(json.dumps(row), flush=True)
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown: one line per scene, ratio and cell; PSNR / SSIM of every method."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    lines = ["| scene | ρ | cell | " + " | ".join(methods) + " |",
+             "|---|---|---|" + "---|" * len(methods)]
+    keys = sorted({(r["scene"], r["ratio"]) for r in rows})
+    for scene, rho in keys:
+        at = {r["method"]: r for r in rows if r["scene"] == scene and r["ratio"] == rho}
+        cells = sorted({c for r in at.values() for c in r["psnr"]})
+        for cell in cells + ["mean"]:
+            def score(m):
+                if m not in at:
+                    return "–"
+                r = at[m]
+                if cell == "mean":
+                    return f"{np.mean(list(r['psnr'].values())):.2f}"
+                return f"{r['psnr'][cell]:.2f} / {r['ssim'][cell]:.3f}"
+            lines.append(f"| {scene} | {rho} | {cell} | " +
+                         " | ".join(score(m) for m in methods) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
