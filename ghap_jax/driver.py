@@ -70,7 +70,8 @@ class ReduceInfo(NamedTuple):
       unconverged_blocks: blocks that stopped at the iteration cap.
       seconds: wall time per stage: "partition", "solve" (the batches' programs, with
         their compilation on a first call), "assemble" (host work on the results: cutting
-        the used slots, the sink), "total".
+        the used slots, the sink), "total"; with `ReduceConfig.allocation="error"` also
+        "allocate" (the probing solves).
       filled: components left empty by the loop and filled from the heaviest members.
     """
 

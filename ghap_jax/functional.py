@@ -200,7 +200,8 @@ def reduce(scene: Scene, count: int, *, config: ReduceConfig = ReduceConfig(),
     "config"))`, or call it inside your own jitted function); vmap it over a batch of
     same-size scenes. With `key = jax.random.PRNGKey(s)` it gives `ghap_jax.reduce(scene,
     count=count, config=ReduceConfig(seed=s))`'s scene to float rounding (`config.seed`,
-    `batch_size` beyond memory, and `shard` are not read here). Every output Gaussian
+    `batch_size` beyond memory, and `shard` are not read here; nor is `allocation`: the
+    quotas fix the traced shapes, so they are always size-proportional here). Every output Gaussian
     carries mass: a component the loop leaves empty is filled from the heaviest members.
 
     Args:
