@@ -274,9 +274,11 @@ def error_quotas(source: Source, blocks: partition.Blocks, plan: Plan,
     probes = quota_rules.probe_quotas(plan.quotas, sizes)
     probe_config = dataclasses.replace(config, weight="ink")
     errors = []
+    # one component width for every probe: one compiled program (unused slots are masked)
+    m = make_plan(plan.input_count, probe_config, count=int(probes[-1].sum()),
+                  allocation=lambda *_: probes[-1], depth=plan.depth).components
     for k in probes:
-        probe = make_plan(plan.input_count, probe_config, count=int(k.sum()),
-                          allocation=lambda *_, k=k: k, depth=plan.depth)
+        probe = Plan(plan.input_count, int(k.sum()), plan.depth, plan.block_size, m, k)
         stats = _solve_into(source, _Discard(), blocks, probe, probe_config, None, {
             "solve": 0.0, "assemble": 0.0})
         errors.append(np.asarray(stats.objective, np.float64))
