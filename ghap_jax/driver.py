@@ -123,7 +123,7 @@ def kd_partition(means: np.ndarray, depth: int, axis: str) -> partition.Blocks:
 
     On CPU the tree is built on the host with NumPy (`partition.kd_blocks_host`: the same
     blocks, nothing to compile, and faster than the compiled build's run alone; see
-    notes/solver.md). Elsewhere the per-axis sorts run on the device; from
+    benchmarks/RESULTS.md). Elsewhere the per-axis sorts run on the device; from
     STEPWISE_PARTITION_MIN points on, the levels are split one jitted call at a time
     (`partition.kd_blocks_stepwise`: the same blocks, a fifth of the peak memory); below
     it, by the single jitted `kd_blocks`.

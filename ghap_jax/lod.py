@@ -1,7 +1,7 @@
 """Level-of-detail chains: GHAP reductions of one scene at several fractions, for streaming.
 
 Level 0 is the most detailed. Each level is `reduce` of the full scene to its fraction
-("full", the default: measured to look better, see notes/sog.md) or of the previous level
+("full", the default: measured to look better, see benchmarks/RESULTS.md) or of the previous level
 ("chain"). With the full scene as source, one KD partition of it serves every level.
 `lod_report` scores every level against the full scene's renders, and
 `ghap_jax.io.lod.write_lod` writes the chain as PlayCanvas streamed SOG.
