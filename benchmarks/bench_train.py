@@ -31,8 +31,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
 SCENES = {"lego": (DATA / "nerf_synthetic_lego", (1.0, 1.0, 1.0)),
-          # the 50 frames whose images ship (transforms.json lists 67; see its SOURCE.md)
-          "fox": (DATA / "instant_ngp_fox" / "transforms_present.json", (0.0, 0.0, 0.0))}
+          # transforms.json lists 67 frames; the loader skips the 17 whose images do not ship
+          # (as instant-ngp does), leaving the 50 of transforms_present.json (its SOURCE.md)
+          "fox": (DATA / "instant_ngp_fox", (0.0, 0.0, 0.0))}
 STAGES = ("a", "ghap", "random", "opacity", "significance", "post")
 EXTRA_STAGES = ("buffers",)  # run on request: fixed against bucket buffers
 

@@ -23,8 +23,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ghap_jax.cameras import Camera, CameraFormatError
-from ghap_jax.refine import Views, image_views
+from ghap_jax.refine import Views, image_views, missing_images, split_dataset
 from ghap_jax.scene import SH_C0, Scene, sh_rest_count
+
+MIN_VIEWS = 2  # one view to train on and one to hold out
 
 
 class Dataset(NamedTuple):
@@ -35,35 +37,54 @@ class Dataset(NamedTuple):
       test: held-out views (may be empty).
       points: (p, 3) SfM points, or None.
       colors: (p, 3) their RGB in [0, 1], or None.
+      listed: views the camera files list (0: not loaded from files).
+      skipped: listed views left out because their image file is missing.
     """
 
     train: Views
     test: Views
     points: np.ndarray | None = None
     colors: np.ndarray | None = None
+    listed: int = 0
+    skipped: int = 0
 
 
 def load_dataset(path: str | Path, *, downscale: int = 1,
                  background: Sequence[float] = (0.0, 0.0, 0.0), train_limit: int | None = None,
-                 test_limit: int | None = None) -> Dataset:
+                 test_limit: int | None = None, skip_missing: bool = True) -> Dataset:
     """Posed photographs of a capture (module docstring), downscaled on load.
+
+    Views whose image file is missing are skipped, as instant-ngp does (its fox lists 67
+    frames and ships 50 images); `Dataset.skipped` counts them.
 
     Args:
       path: the dataset folder (or a transforms json / cameras.json inside it).
       downscale: integer area-average factor.
       background: RGB composited under transparent pixels (NeRF-synthetic RGBA).
       train_limit, test_limit: keep at most this many views of each split (None: all).
+      skip_missing: skip views without an image file; False: a missing image is an error.
 
     Raises:
-      CameraFormatError: unreadable cameras, images or points.
+      CameraFormatError: unreadable cameras, images or points; fewer than
+        `MIN_VIEWS` views with an image.
       ValueError: too few views to hold some out.
     """
     path = Path(path)
+    listed, missing = 0, 0
+    for src in split_dataset(path):
+        if src is not None:
+            n, names = missing_images(src)
+            listed, missing = listed + n, missing + len(names)
+    if skip_missing and listed - missing < MIN_VIEWS:
+        # checked before any image is decoded: one to train on and one to hold out
+        raise CameraFormatError(f"{path}: only {listed - missing} of {listed} views have an "
+                                f"image file; training needs at least {MIN_VIEWS}")
     train, test = image_views(path, background=background, downscale=downscale,
-                              limit=train_limit,
+                              limit=train_limit, skip_missing=skip_missing,
                               heldout=test_limit if test_limit is not None else 1 << 30)
     points, colors = read_colmap_points(path if path.is_dir() else path.parent)
-    return Dataset(train, test, points, colors)
+    return Dataset(train, test, points, colors, listed=listed,
+                   skipped=missing if skip_missing else 0)
 
 
 def read_colmap_points(folder: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:

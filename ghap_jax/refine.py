@@ -215,9 +215,43 @@ def _find_image(folder: Path, name: str) -> Path | None:
     return None
 
 
+def _image_folder(path: str | Path, images: str | Path | None) -> Path:
+    """Where images without a path of their own are looked for (see `load_image_views`)."""
+    if images is not None:
+        return Path(images)
+    base = Path(path)
+    root = base.parent if base.is_file() else base
+    return root / "images" if (root / "images").is_dir() else root
+
+
+def _image_files(rig: CameraSet, folder: Path) -> list[Path | None]:
+    """The image file of every view of `rig` (None where none is found)."""
+    files = []
+    for listed, name in zip(rig.image_paths, rig.names):
+        files.append(listed if listed is not None and Path(listed).is_file()
+                     else _find_image(folder, name))
+    return files
+
+
+def missing_images(path: str | Path, *, images: str | Path | None = None
+                   ) -> tuple[int, tuple[str, ...]]:
+    """(views listed, names of the views whose image file is missing) of a camera file.
+
+    Args:
+      path, images: as `load_image_views` takes them.
+
+    Raises:
+      CameraFormatError: unreadable cameras.
+    """
+    rig = load_cameras(path)
+    files = _image_files(rig, _image_folder(path, images))
+    return len(rig), tuple(n for n, f in zip(rig.names, files) if f is None)
+
+
 def load_image_views(path: str | Path, *, images: str | Path | None = None,
                      background: Sequence[float] = (0.0, 0.0, 0.0), downscale: int = 1,
-                     limit: int | None = None, every: int = 1) -> Views:
+                     limit: int | None = None, every: int = 1,
+                     skip_missing: bool = False) -> Views:
     """Photographs with their cameras, downscaled on load.
 
     Args:
@@ -229,28 +263,30 @@ def load_image_views(path: str | Path, *, images: str | Path | None = None,
       downscale: integer area-average factor applied while loading.
       limit: keep at most this many views (after `every`).
       every: keep every `every`-th view.
+      skip_missing: drop views whose image file is missing before `every` and `limit`
+        (instant-ngp does: its fox lists 67 frames and ships 50 images); `missing_images`
+        tells which. False: a missing image is an error.
 
     Raises:
-      CameraFormatError: unreadable cameras or a missing/unreadable image.
+      CameraFormatError: unreadable cameras or images, a missing image (unless
+        `skip_missing`), or no view with an image.
     """
     rig: CameraSet = load_cameras(path)
-    base = Path(path)
-    folder = Path(images) if images is not None else None
-    if folder is None:
-        root = base.parent if base.is_file() else base
-        folder = root / "images" if (root / "images").is_dir() else root
-    keep = list(range(0, len(rig), every))[:limit]
+    folder = _image_folder(path, images)
+    files = _image_files(rig, folder)
+    present = [i for i, f in enumerate(files) if f is not None or not skip_missing]
+    if skip_missing and rig.names and not present:
+        raise CameraFormatError(f"{path}: none of the {len(rig)} views has an image "
+                                f"(looked in {folder})")
+    keep = present[::every][:limit]
     if not keep:
         raise CameraFormatError(f"{path}: no views")
     imgs, alphas, cams = [], [], []
     for i in keep:
-        img_path = rig.image_paths[i]
-        if img_path is None or not Path(img_path).is_file():
-            img_path = _find_image(folder, rig.names[i])
-        if img_path is None:
+        if files[i] is None:
             raise CameraFormatError(f"{path}: no image found for view {rig.names[i]!r} "
                                     f"(looked in {folder})")
-        rgb, alpha = read_image(img_path, background)
+        rgb, alpha = read_image(files[i], background)
         cam = rig.cameras[i]
         if rgb.shape[:2] != (cam.height, cam.width):
             cam = resize(cam, rgb.shape[1], rgb.shape[0])
@@ -286,8 +322,8 @@ HOLDOUT_EVERY = 8  # the LLFF convention: every 8th view is held out
 
 
 def image_views(dataset: str | Path, *, background: Sequence[float] = (0.0, 0.0, 0.0),
-                downscale: int = 1, limit: int | None = None,
-                heldout: int = 12) -> tuple[Views, Views]:
+                downscale: int = 1, limit: int | None = None, heldout: int = 12,
+                skip_missing: bool = False) -> tuple[Views, Views]:
     """(training Views, held-out Views) of a photograph dataset.
 
     NeRF folders use their test split as the held-out views; other datasets hold out every
@@ -299,13 +335,15 @@ def image_views(dataset: str | Path, *, background: Sequence[float] = (0.0, 0.0,
       downscale: integer area-average factor applied while loading.
       limit: at most this many training views (None: all).
       heldout: at most this many held-out views.
+      skip_missing: drop views whose image is missing (`load_image_views`); the held-out
+        views are then every `HOLDOUT_EVERY`-th of those left.
 
     Raises:
       CameraFormatError: unreadable cameras or images.
       ValueError: too few views to hold some out.
     """
     train_src, test_src = split_dataset(dataset)
-    load = {"background": background, "downscale": downscale}
+    load = {"background": background, "downscale": downscale, "skip_missing": skip_missing}
     if test_src is not None:
         return (load_image_views(train_src, limit=limit, **load),
                 load_image_views(test_src, limit=heldout, **load))

@@ -3,8 +3,10 @@
 Writes the trained scene as an INRIA .ply and the training and test cameras (at the
 photographs' resolution) as an INRIA cameras.json beside it, both only when training
 finished. `--reduce-at K --ratio R | --count N` reduces with GHAP (or `--method`) at step K
-and trains on without densification. Exit codes: 0 ok, 1 data problem, 2 usage,
-130 interrupted (no output written; a `--checkpoint` file may hold the progress).
+and trains on without densification. Frames whose image file is missing are skipped, as
+instant-ngp does (one line on stderr says how many). Exit codes: 0 ok, 1 data problem
+(unreadable cameras or images, fewer than 2 frames with an image), 2 usage, 130 interrupted
+(no output written; a `--checkpoint` file may hold the progress).
 """
 
 from __future__ import annotations
@@ -116,6 +118,9 @@ def run(args: argparse.Namespace) -> int:
     config = _config(args, background)
     with refusals(root):
         dataset = load_dataset(root, downscale=args.downscale, background=background)
+    if dataset.skipped:
+        print(f"skipped {dataset.skipped} of {dataset.listed} frames with no image",
+              file=sys.stderr)
     state = None
     if args.resume:
         try:
@@ -144,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         save_inria_cameras(tmp, [full(c) for c in views],
                            list(dataset.train.names) + list(dataset.test.names))
     report = train.summary(history, state)
-    report.update(output=str(out), cameras=str(cams_path),
+    report.update(output=str(out), cameras=str(cams_path), skipped_frames=dataset.skipped,
                   config={k: v for k, v in dataclasses.asdict(config).items()
                           if k in ("steps", "background", "buffer", "seed")})
     if args.json:

@@ -1,0 +1,72 @@
+"""Loading posed photographs: instant-ngp transforms whose frames list missing images."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ghap_jax import cli
+from ghap_jax.cameras import CameraFormatError
+from ghap_jax.datasets import load_dataset
+
+SIZE = 8
+
+
+def _capture(folder, frames: int, present: set[int]) -> None:
+    """An instant-ngp transforms.json of `frames` frames; only those in `present` get a PNG
+    whose every pixel is (i / 16, 0.5, 0.25), so a loaded view tells which file it came from."""
+    (folder / "images").mkdir(parents=True)
+    entries = []
+    for i in range(frames):
+        c2w = np.eye(4)
+        c2w[:3, 3] = (np.cos(i), np.sin(i), 3.0)
+        entries.append({"file_path": f"images/{i:04d}.png", "transform_matrix": c2w.tolist()})
+        if i in present:
+            pixel = np.array([i * 16, 128, 64], np.uint8)
+            Image.fromarray(np.tile(pixel, (SIZE, SIZE, 1))).save(
+                folder / "images" / f"{i:04d}.png")
+    (folder / "transforms.json").write_text(json.dumps(
+        {"fl_x": 10.0, "fl_y": 10.0, "w": SIZE, "h": SIZE, "frames": entries}))
+
+
+def test_frames_without_an_image_are_skipped(tmp_path):
+    present = set(range(10)) - {3}
+    _capture(tmp_path, 10, present)
+    data = load_dataset(tmp_path)
+    assert (data.listed, data.skipped) == (10, 1)
+    # the held-out views are every 8th of the 9 present frames: 0 and 9
+    kept = sorted(present)
+    assert data.test.names == (f"{kept[0]:04d}", f"{kept[8]:04d}")
+    assert data.train.names == tuple(f"{i:04d}" for i in kept[1:8])
+    for views in (data.train, data.test):
+        frame = np.array([int(n) for n in views.names])
+        np.testing.assert_allclose(views.images[:, 0, 0, 0], frame * 16 / 255, atol=1e-6)
+    # without skipping, the missing image is still an error naming the frame
+    with pytest.raises(CameraFormatError, match="'0003'"):
+        load_dataset(tmp_path, skip_missing=False)
+
+
+@pytest.mark.parametrize("present", [set(), {4}])
+def test_fewer_than_two_frames_with_images_are_refused(tmp_path, present):
+    _capture(tmp_path, 5, present)
+    with pytest.raises(CameraFormatError, match=f"only {len(present)} of 5 views"):
+        load_dataset(tmp_path)
+
+
+def test_cli_train_says_how_many_frames_it_skipped(tmp_path, capsys):
+    capture, out = tmp_path / "capture", tmp_path / "out.ply"
+    _capture(capture, 5, {0, 1, 2, 4})
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, a=np.zeros(2))
+    # a bad --resume file stops the run right after loading, before any training
+    assert cli.main(["train", str(capture), str(out), "--resume", str(bad)]) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "skipped 1 of 5 frames with no image"
+    assert len(err) == 2 and "bad.npz" in err[1] and not out.exists()
+    _capture(tmp_path / "empty", 5, set())
+    assert cli.main(["train", str(tmp_path / "empty"), str(out)]) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "only 0 of 5 views have an image file" in err[0]
