@@ -85,3 +85,15 @@ def test_every_ghap_only_flag_is_refused_by_a_baseline(opt):
 def test_a_value_the_config_refuses_is_a_usage_error():
     with pytest.raises(UsageError, match="tolerances must be non-negative"):
         options.reduce_config(_parse("--tol", -1))
+
+
+def test_every_opacity_rule_of_the_config_is_a_choice():
+    import typing
+
+    rules = typing.get_args(typing.get_type_hints(ReduceConfig)["opacity"])
+    opacity = next(o for o in options.OPTIONS if o.flag == "--opacity")
+    assert "fit" in rules and set(opacity.choices) == set(rules)
+    for command in ("reduce", "compact"):
+        args = build_parser().parse_args([command, "in.ply", "out.ply", "--ratio", "0.1",
+                                          "--opacity", "fit"])
+        assert options.reduce_config(args).opacity == "fit"

@@ -213,3 +213,30 @@ def test_cli_train_reduce_at_end_to_end(dataset, tmp_path, capsys):
 
     with pytest.raises(UsageError, match="exists"):
         args.run(args)
+
+
+def _train_args(*extra):
+    from ghap_jax.cli import build_parser
+
+    return build_parser().parse_args(["train", "capture", "out.ply", "--steps", "100",
+                                      *map(str, extra)])
+
+
+def test_cli_reduction_flags_reach_the_config():
+    from ghap_jax.cli import train as train_cli
+    from ghap_jax.cli._common import UsageError
+
+    args = _train_args("--reduce-at", 50, "--ratio", 0.1, "--min-opacity", 0.02,
+                       "--restart-lr", "--method", "opacity")
+    got = train_cli._config(args, BACKGROUND).reduce
+    assert got == train.ReduceAt(step=50, ratio=0.1, method="opacity", min_opacity=0.02,
+                                 restart_lr=True)
+    plain = train_cli._config(_train_args("--reduce-at", 50, "--count", 9), BACKGROUND)
+    assert (plain.reduce.min_opacity, plain.reduce.restart_lr) == (0.0, False)
+    # without --reduce-at they would do nothing: refused; a bad opacity is a usage error
+    for extra in (("--restart-lr",), ("--min-opacity", 0.1)):
+        with pytest.raises(UsageError, match=f"{extra[0]} need --reduce-at"):
+            train_cli._config(_train_args(*extra), BACKGROUND)
+    with pytest.raises(UsageError, match="min_opacity"):
+        train_cli._config(_train_args("--reduce-at", 5, "--ratio", 0.5, "--min-opacity", 1.5),
+                          BACKGROUND)

@@ -87,8 +87,9 @@ OPTIONS: tuple[Option, ...] = (
            choices=("nearest", "blend"), fields=_appearance),
     Option("--opacity", "opacity", "merged opacity, overriding --appearance: union "
            "1 - prod(1 - alpha) (default), ink (keeps the sum of opacity x projected area), "
-           "coverage (union weighted by each member's share of the area), nearest",
-           choices=("nearest", "union", "ink", "coverage")),
+           "coverage (union weighted by each member's share of the area), fit (the "
+           "L2-closest merged amplitude, capped at union), nearest",
+           choices=("nearest", "union", "ink", "coverage", "fit")),
     Option("--frobenius-unit", "gmr.frobenius_unit", "frobenius cost unit in block Gaussian "
            "sizes (default 4; 0: the scene's own units, as the released code)", float),
     Option("--weight", "weight", "clustering weight: opacity (default, the paper) or ink "

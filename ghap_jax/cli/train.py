@@ -43,6 +43,12 @@ def add_parser(subparsers) -> None:
     amount.add_argument("--count", type=positive_int, help="with --reduce-at: exact count")
     p.add_argument("--method", choices=("ghap", "random", "opacity", "significance"),
                    default="ghap", help="reducer of --reduce-at (default ghap)")
+    p.add_argument("--min-opacity", type=float, default=None, metavar="A",
+                   help="with --reduce-at: first drop Gaussians below this opacity (the "
+                        "count is kept; default 0: none dropped)")
+    p.add_argument("--restart-lr", action="store_true",
+                   help="with --reduce-at: restart the position learning-rate decay after "
+                        "the reduction")
     p.add_argument("--eval-every", type=int, default=0, metavar="K",
                    help="test-split PSNR every K steps (default: at the end only)")
     p.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint (.npz)")
@@ -68,15 +74,21 @@ def _config(args: argparse.Namespace, background):
     from ghap_jax.density import DensityConfig
     from ghap_jax.train import ReduceAt, TrainConfig
 
-    if args.reduce_at is None and (args.ratio is not None or args.count is not None):
-        raise UsageError("--ratio/--count need --reduce-at")
+    if args.reduce_at is None:
+        given = [flag for flag, value in (("--ratio", args.ratio), ("--count", args.count),
+                                          ("--min-opacity", args.min_opacity),
+                                          ("--restart-lr", args.restart_lr or None))
+                 if value is not None]
+        if given:
+            raise UsageError(f"{'/'.join(given)} need --reduce-at")
     reduce = None
     if args.reduce_at is not None:
         if args.ratio is None and args.count is None:
             raise UsageError("--reduce-at needs --ratio or --count")
         try:
             reduce = ReduceAt(step=args.reduce_at, count=args.count, ratio=args.ratio,
-                              method=args.method, seed=args.seed)
+                              method=args.method, seed=args.seed,
+                              min_opacity=args.min_opacity or 0.0, restart_lr=args.restart_lr)
         except ValueError as err:
             raise UsageError(str(err)) from None
     try:
