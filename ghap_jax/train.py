@@ -19,7 +19,8 @@ bucket, less work per step while the scene is small). Both give the same trainin
 `ReduceAt(step, count | ratio, method)` reduces the scene at that step with GHAP (or a
 `ghap_jax.baselines` pruning rule), resets the optimiser state, and trains on with
 densification off, as in the paper. Checkpoints (`save_checkpoint`) hold the parameters,
-optimiser state, statistics, step and PRNG key; a resumed run equals an uninterrupted one.
+optimiser state, statistics, step, PRNG key and latest test PSNR; a resumed run equals an
+uninterrupted one.
 Nothing here prints; pass `progress`.
 """
 
@@ -326,6 +327,8 @@ class TrainState(NamedTuple):
       key: the run's PRNG key (per-step keys are folded in from it).
       capacity: the render capacity in use (kept so a resumed run compiles the same shapes).
       reduced: whether the reduction has been applied (densification is then off).
+      last_psnr: the latest mean test PSNR (dB) of the run, None before the first scoring
+        (kept so a resumed run's progress goes on showing it).
     """
 
     params: dict
@@ -336,6 +339,7 @@ class TrainState(NamedTuple):
     key: jax.Array
     capacity: splat.Capacity
     reduced: bool = False
+    last_psnr: float | None = None
 
     @property
     def count(self) -> int:
@@ -404,7 +408,9 @@ def save_checkpoint(path: str | Path, state: TrainState) -> None:
     arrays.update(active=np.asarray(state.active), step=np.asarray(state.step),
                   key=np.asarray(jax.random.key_data(state.key)),
                   capacity=np.asarray([state.capacity.intersections, state.capacity.chunks]),
-                  reduced=np.asarray(state.reduced))
+                  reduced=np.asarray(state.reduced),
+                  last_psnr=np.asarray(np.nan if state.last_psnr is None else state.last_psnr,
+                                       np.float64))
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         np.savez(f, **arrays)
@@ -433,12 +439,15 @@ def load_checkpoint(path: str | Path) -> TrainState:
         stats = density.DensityStats(*(jnp.asarray(arrays[f"stats/{k}"])
                                        for k in density.DensityStats._fields))
         cap = arrays["capacity"]
+        # checkpoints from before last_psnr was kept have none
+        psnr = float(arrays.get("last_psnr", np.nan))
         return TrainState(params=params, adam=adam, stats=stats,
                           active=jnp.asarray(arrays["active"], bool),
                           step=int(arrays["step"]),
                           key=jax.random.wrap_key_data(jnp.asarray(arrays["key"])),
                           capacity=splat.Capacity(int(cap[0]), int(cap[1])),
-                          reduced=bool(arrays["reduced"]))
+                          reduced=bool(arrays["reduced"]),
+                          last_psnr=None if math.isnan(psnr) else psnr)
     except KeyError as exc:
         raise ValueError(f"{path}: not a training checkpoint (missing {exc})") from None
 
@@ -578,7 +587,6 @@ def train(dataset: Dataset, config: TrainConfig = TrainConfig(), *,
     events: list[Event] = []
     losses, counts, eval_steps, eval_psnr = [], [], [], []
     traces0, t0 = _TRACES[0], time.perf_counter()
-    last_psnr = None
     count = state.count
     first_step = state.step + 1
 
@@ -617,9 +625,9 @@ def train(dataset: Dataset, config: TrainConfig = TrainConfig(), *,
             # scored before this step's density control and reset, as the reference does
             scores = score(state)
             if scores is not None:
-                last_psnr = scores.psnr
+                state = state._replace(last_psnr=scores.psnr)
                 eval_steps.append(step)
-                eval_psnr.append(last_psnr)
+                eval_psnr.append(scores.psnr)
         densifying = not state.reduced and step < sched.densify_until
         if (densifying and step > sched.densify_from and step % sched.densify_every == 0):
             state = _grow_for(state, config, cap, events)
@@ -649,11 +657,12 @@ def train(dataset: Dataset, config: TrainConfig = TrainConfig(), *,
         if checkpoint is not None and checkpoint_every and step % checkpoint_every == 0:
             save_checkpoint(checkpoint, state)
         if progress is not None:
-            progress(step, config.steps, float(loss), last_psnr, count)
+            progress(step, config.steps, float(loss), state.last_psnr, count)
     final = None
     if state.step == config.steps:
         final = score(state)
         if final is not None:
+            state = state._replace(last_psnr=final.psnr)
             eval_steps.append(state.step)
             eval_psnr.append(final.psnr)
     if checkpoint is not None:
@@ -728,7 +737,7 @@ def _apply_reduction(state: TrainState, config: TrainConfig, cameras: Sequence[C
     # fixed buffers keep their size (the step is not traced again); buckets shrink to fit
     size = int(state.active.shape[0]) if config.buffer == "fixed" else count
     new = init_state(reduced, size, state.key, capacity)
-    new = new._replace(step=state.step, reduced=True)
+    new = new._replace(step=state.step, reduced=True, last_psnr=state.last_psnr)
     events.append(Event(state.step, "reduce", count, {
         "method": spec.method, "from": alive, "kept_opaque": scene.count, "to": count, "seconds": round(seconds, 3)}))
     return new

@@ -56,7 +56,7 @@ def dataset() -> Dataset:
 CONFIG = train.TrainConfig(steps=40, background=BACKGROUND, sh_degree=1, sh_every=20,
                            densify_from=4, densify_until=30, densify_every=8, reset_every=24,
                            init_points=48, density=DensityConfig(max_count=160),
-                           buffer="fixed")
+                           buffer="fixed", eval_every=10)
 
 
 @pytest.fixture(scope="module")
@@ -81,13 +81,30 @@ def test_resumed_run_equals_uninterrupted(dataset, full_run, tmp_path):
     _, state_half, _ = train.train(dataset, CONFIG, stop_at=17, checkpoint=ckpt)
     resumed = train.load_checkpoint(ckpt)
     assert resumed.step == 17
-    _, state_end, hist_end = train.train(dataset, CONFIG, state=resumed)
+    # the test PSNR of step 10 survives the checkpoint: the resumed progress shows it
+    np.testing.assert_array_equal(hist_full.eval_steps, [10, 20, 30, 40])
+    assert resumed.last_psnr == state_half.last_psnr == hist_full.eval_psnr[0]
+    shown = {}
+    _, state_end, hist_end = train.train(
+        dataset, CONFIG, state=resumed,
+        progress=lambda step, total, loss, psnr, n: shown.setdefault(step, psnr))
+    assert shown[18] == hist_full.eval_psnr[0] and shown[20] == hist_full.eval_psnr[1]
+    assert state_end.last_psnr == state_full.last_psnr == hist_full.scores.psnr
     np.testing.assert_array_equal(np.asarray(state_end.active), np.asarray(state_full.active))
     for name in train.PARAMS:
         np.testing.assert_allclose(np.asarray(state_end.params[name]),
                                    np.asarray(state_full.params[name]), rtol=0, atol=1e-6)
     np.testing.assert_allclose(hist_end.loss, hist_full.loss[17:], rtol=1e-6)
     assert hist_end.first_step == 18
+
+
+def test_checkpoint_without_last_psnr_still_loads(full_run, tmp_path):
+    ckpt = tmp_path / "old.npz"
+    train.save_checkpoint(ckpt, full_run[1])
+    with np.load(ckpt) as data:  # the format before last_psnr was kept
+        np.savez(ckpt, **{k: data[k] for k in data.files if k != "last_psnr"})
+    assert train.load_checkpoint(ckpt).last_psnr is None
+    assert train.load_checkpoint(ckpt).step == 40
 
 
 def test_checkpoint_rejects_other_files(tmp_path):
