@@ -55,6 +55,25 @@ def ghap_methods() -> dict[str, Callable]:
     return methods
 
 
+def config_method(spec: str) -> Callable:
+    """fn(scene, count) for a method named "ghap:field=value,...": ReduceConfig fields, and
+    GMRConfig fields as "gmr.field" (values parsed as float when they look like numbers),
+    e.g. "ghap:opacity=ink,weight=ink,gmr.cost=kl"."""
+    from ghap_jax import ReduceConfig, reduce
+
+    top, sub = {}, {}
+    for item in spec.split(":", 1)[1].split(","):
+        key, value = item.split("=")
+        try:
+            value = float(value) if "." in value or "e" in value.lower() else int(value)
+        except ValueError:
+            pass
+        (sub if key.startswith("gmr.") else top)[key.removeprefix("gmr.")] = value
+    base = ReduceConfig()
+    cfg = dataclasses.replace(base, gmr=dataclasses.replace(base.gmr, **sub), **top)
+    return lambda scene, count: reduce(scene, count=count, config=cfg)[0]
+
+
 def splat_transform_tool() -> Path:
     return SPLAT_TRANSFORM if SPLAT_TRANSFORM.is_file() else MAIN_TOOL
 
@@ -137,7 +156,8 @@ def main() -> None:
                 if method in ST_FLAGS:
                     reduced = splat_transform(SCENES[name], count, ST_FLAGS[method], args.cache)
                 else:
-                    reduced = ghap[method](full, count)
+                    fn = config_method(method) if method.startswith("ghap:") else ghap[method]
+                    reduced = fn(full, count)
                 scores = {cell: evaluate_groups(reduced, v) for cell, v in views.items()}
                 row = {"scene": name, "ratio": rho, "method": label, "count": int(reduced.count),
                        "psnr": {c: round(s.psnr, 3) for c, s in scores.items()},

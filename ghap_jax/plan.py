@@ -24,7 +24,10 @@ class ReduceConfig:
     The defaults are chosen for a reduction that looks right before any fine-tuning:
     moment-matched covariances (merged Gaussians cover their members instead of leaving
     holes), the frobenius cost in units of each block's Gaussian size (so a scene's units
-    do not decide the clusters), opacity-weighted colour and mass-preserving opacity. See
+    do not decide the clusters), k-means++ starting components (D^2 sampling: spread over
+    the block, so few clusters start on top of each other; +0.1 to +2.4 dB against the
+    paper's uniform random subset on every scene, cross-family), opacity-weighted colour
+    and mass-preserving opacity. See
     benchmarks/RESULTS.md (bench_quality) for every rule against the others and against
     pruning and splat-transform; `ReduceConfig.reference()` is the released recipe.
 
@@ -64,7 +67,8 @@ class ReduceConfig:
         XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
 
-    gmr: gmr.GMRConfig = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0)
+    gmr: gmr.GMRConfig = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0,
+                                       init="kmeans++")
     partition: partition.PartitionConfig = partition.PartitionConfig()
     colour: Literal["nearest", "blend"] = "blend"
     opacity: Literal["nearest", "union", "ink", "coverage", "fit"] = "union"
