@@ -129,7 +129,13 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("/tmp/ghap_vs_splat/rows.jsonl"))
     p.add_argument("--tag", default="", help="suffix of the method names in --out")
     p.add_argument("--table", action="store_true", help="print the table of --out, run nothing")
+    p.add_argument("--scene-path", nargs="*", default=[], metavar="NAME=PATH",
+                   help="extra scenes by path (e.g. a trained lego)")
     args = p.parse_args()
+    for item in args.scene_path:
+        key, path = item.split("=", 1)
+        SCENES[key] = Path(path)
+        args.scenes.append(key)
     args.cache.mkdir(parents=True, exist_ok=True)
     if args.table:
         print(table([json.loads(x) for x in args.out.read_text().splitlines()]))

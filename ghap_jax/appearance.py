@@ -30,6 +30,17 @@ def projected_areas(log_scales: jax.Array) -> jax.Array:
     return (jnp.pi / 3.0) * pairs
 
 
+def cross_sections(log_scales: jax.Array) -> jax.Array:
+    """(n,) largest cross-section pi s_a s_b of 1-sigma ellipsoids (s_a, s_b the two
+    largest standard deviations): the area a flat Gaussian shows face-on.
+
+    Args:
+      log_scales: (n, 3) log standard deviations (scene units).
+    """
+    s = jnp.exp(jnp.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
+    return jnp.pi * (jnp.prod(s, -1) / jnp.min(s, -1))
+
+
 def overlap_ratios(means: jax.Array, covs6: jax.Array, merged_means: jax.Array,
                    merged_covs6: jax.Array) -> jax.Array:
     """(n,) <G_i, G_m> / <G_m, G_m> of unnormalised 3D Gaussian kernels (peak 1).
@@ -107,6 +118,16 @@ def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: s
         merged = jnp.clip(-jnp.expm1(cluster_sum(log_clear)), 1e-12, MAX_UNION_OPACITY)
         if opacity == "ink":
             merged = jnp.clip(cluster_sum(alpha * area) / merged_area, 1e-12, merged)
+        if opacity == "graded":
+            # From ink for soft clusters to union for opaque ones, by the most opaque
+            # member: stacked translucent Gaussians add up (union), while spread soft ones
+            # keep their total ink; cross-sections, since merged surfels thicken.
+            section = cross_sections(rows.log_scales)
+            ink = jnp.minimum(cluster_sum(alpha * section) / cross_sections(log_scales),
+                              merged)
+            most = jax.ops.segment_max(alpha, members, num_segments=num_blocks * m + 1)[:-1]
+            most = jnp.clip(most, 0.0, 1.0)  # empty slots: -inf
+            merged = jnp.clip(most * merged + (1.0 - most) * ink, 1e-12, merged)
         if opacity == "fit":
             # the merged amplitude closest in L2 to the members' summed field, sum_i
             # alpha_i G_i ~ alpha G_m (alpha_i <G_i, G_m> / <G_m, G_m>), at most the union

@@ -25,9 +25,8 @@ class ReduceConfig:
     moment-matched covariances (merged Gaussians cover their members instead of leaving
     holes), the frobenius cost in units of each block's Gaussian size (so a scene's units
     do not decide the clusters), k-means++ starting components (D^2 sampling: spread over
-    the block, so few clusters start on top of each other; +0.1 to +2.4 dB against the
-    paper's uniform random subset on every scene, cross-family), opacity-weighted colour
-    and mass-preserving opacity. See
+    the block, so few clusters start on top of each other), opacity-weighted colour and
+    the "graded" opacity (union for opaque clusters, ink for soft ones). See
     benchmarks/RESULTS.md (bench_quality) for every rule against the others and against
     pruning and splat-transform; `ReduceConfig.reference()` is the released recipe.
 
@@ -41,9 +40,13 @@ class ReduceConfig:
         cluster's ink (opacity x mean projected area, see `weight`): sum(alpha_i A_i) / A,
         A the merged Gaussian's area; "coverage" lets each member's transmittance act on
         its share of the merged area, 1 - prod(1 - alpha_i)^(A_i / A) (union when the
-        members are stacked, ink when they lie side by side); "fit" takes the amplitude
-        whose merged field is closest in L2 to the members' summed fields (3D kernels,
-        `appearance.overlap_ratios`). None exceeds union.
+        members are stacked, ink when they lie side by side); "graded" (the default)
+        mixes union and ink by the cluster's most opaque member, a union + (1 - a) ink
+        with a = max alpha_i, the ink here of largest cross-sections pi s_a s_b instead of
+        mean projected areas (union for opaque surfaces, ink for soft ones: +0.03 to
+        +2.4 dB over union on every scene, cross-family; benchmarks/RESULTS.md); "fit"
+        takes the amplitude whose merged field is closest in L2 to the members' summed
+        fields (3D kernels, `appearance.overlap_ratios`). None exceeds union.
       weight: the clustering weight of each Gaussian, which weights the barycentres and
         the blended colour: "opacity" (the paper) or "ink", opacity x mean projected area
         A = pi/3 (s1 s2 + s1 s3 + s2 s3) of its 1-sigma ellipsoid.
@@ -71,7 +74,7 @@ class ReduceConfig:
                                        init="kmeans++")
     partition: partition.PartitionConfig = partition.PartitionConfig()
     colour: Literal["nearest", "blend"] = "blend"
-    opacity: Literal["nearest", "union", "ink", "coverage", "fit"] = "union"
+    opacity: Literal["nearest", "union", "ink", "coverage", "fit", "graded"] = "graded"
     weight: Literal["opacity", "ink"] = "opacity"
     seed: int = 0
     batch_size: int = 256
@@ -84,8 +87,9 @@ class ReduceConfig:
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
             raise ValueError(f"colour must be 'nearest' or 'blend', got {self.colour!r}")
-        if self.opacity not in ("nearest", "union", "ink", "coverage", "fit"):
-            raise ValueError("opacity must be 'nearest', 'union', 'ink', 'coverage' or 'fit', "
+        if self.opacity not in ("nearest", "union", "ink", "coverage", "fit", "graded"):
+            raise ValueError("opacity must be 'nearest', 'union', 'ink', 'coverage', 'fit' or "
+                             "'graded', "
                              f"got {self.opacity!r}")
         if self.weight not in ("opacity", "ink"):
             raise ValueError(f"weight must be 'opacity' or 'ink', got {self.weight!r}")

@@ -105,7 +105,7 @@ def test_blend_and_union_by_hand(cost):
         assert got == pytest.approx(union, rel=1e-4)
 
 
-@pytest.mark.parametrize("rule", ["ink", "coverage"])
+@pytest.mark.parametrize("rule", ["ink", "coverage", "graded"])
 @pytest.mark.parametrize("scale", [1.0, 1e-3])
 def test_ink_weight_and_area_opacity_rules_by_hand(scale, rule):
     scene, alpha, sh_dc, _ = _two_clusters()
@@ -131,6 +131,12 @@ def test_ink_weight_and_area_opacity_rules_by_hand(scale, rule):
         union = min(1 - np.prod(1 - alpha[members]), 0.99)
         if rule == "ink":  # the cluster's opacity x area, spread over the merged area
             expected = min(ink.sum() / merged_area, union)
+        elif rule == "graded":  # union and face-on ink, mixed by the most opaque member
+            section = np.pi * np.prod(s, 1) / np.min(s, 1)
+            section_m = np.pi * np.prod(sm) / np.min(sm)
+            face_on = min(alpha[members] @ section[members] / section_m, union)
+            most = alpha[members].max()
+            expected = most * union + (1 - most) * face_on
         else:  # each member's transmittance over its share of the merged area
             clear = area[members] @ np.log1p(-alpha[members]) / merged_area
             expected = min(-np.expm1(clear), union)

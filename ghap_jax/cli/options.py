@@ -57,7 +57,7 @@ class Option(NamedTuple):
 def _appearance(value: str) -> dict[str, str]:
     blend = value == "blend"
     return {"colour": "blend" if blend else "nearest",
-            "opacity": "union" if blend else "nearest"}
+            "opacity": "graded" if blend else "nearest"}
 
 
 # Order matters where two options set one field: --opacity comes after --appearance.
@@ -82,8 +82,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("--atol", "gmr.atol", "absolute tolerance", float),
     Option("--seed", "seed", "GHAP initialisation, random baseline subset, significance orbit "
            "rig", int, methods=METHODS),
-    Option("--appearance", "colour", "blend (default): opacity-weighted colour, opacity "
-           "1 - prod(1 - alpha); nearest: copy the donor's (the reference)",
+    Option("--appearance", "colour", "blend (default): opacity-weighted colour, graded "
+           "opacity (see --opacity); nearest: copy the donor's (the reference)",
            choices=("nearest", "blend"), fields=_appearance),
     Option("--opacity", "opacity", "merged opacity, overriding --appearance: union "
            "1 - prod(1 - alpha) (default), ink (keeps the sum of opacity x projected area), "
