@@ -76,6 +76,9 @@ def ghap_methods() -> dict[str, object]:
         "ghap-coverage-opacity": dataclasses.replace(base, opacity="coverage"),
         "ghap-ink": dataclasses.replace(base, weight="ink", opacity="ink"),
         "ghap-reference": ReduceConfig.reference(),
+        # the default before k-means++ starts and graded opacity (2026-12-16)
+        "ghap-previous": dataclasses.replace(
+            base, opacity="union", gmr=dataclasses.replace(base.gmr, init="random")),
     }
     return rows
 

@@ -185,4 +185,5 @@ def test_reference_preset():
     assert config.partition.depth == 10 and config.min_variance == 1e-6
     assert not config.gmr.moment_matching and config.colour == config.opacity == "nearest"
     default = R.ReduceConfig()
-    assert default.gmr.moment_matching and (default.colour, default.opacity) == ("blend", "union")
+    assert default.gmr.moment_matching and (default.colour, default.opacity) == ("blend", "graded")
+    assert (default.gmr.init, config.gmr.init) == ("kmeans++", "random")
