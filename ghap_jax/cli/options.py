@@ -80,6 +80,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("--tol", "gmr.rtol", "relative objective change that stops a block (default 3e-3)",
            float),
     Option("--atol", "gmr.atol", "absolute tolerance", float),
+    Option("--init", "gmr.init", "starting components: kmeans++ (default; D^2 sampling), "
+           "random (the paper's uniform subset), farthest", choices=("kmeans++", "random",
+                                                                       "farthest")),
     Option("--seed", "seed", "GHAP initialisation, random baseline subset, significance orbit "
            "rig", int, methods=METHODS),
     Option("--appearance", "colour", "blend (default): opacity-weighted colour, graded "
