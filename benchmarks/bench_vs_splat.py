@@ -140,6 +140,8 @@ def main() -> None:
     if args.table:
         print(table([json.loads(x) for x in args.out.read_text().splitlines()]))
         return
+    import jax
+
     from ghap_jax.io import read_scene
     from ghap_jax.plan import target_count
     from ghap_jax.refine import evaluate_groups
@@ -168,6 +170,9 @@ def main() -> None:
                 row = {"scene": name, "ratio": rho, "method": label, "count": int(reduced.count),
                        "psnr": {c: round(s.psnr, 3) for c, s in scores.items()},
                        "ssim": {c: round(s.ssim, 4) for c, s in scores.items()}}
+                # Each method compiles its own programs; drop them, or a long run reaches
+                # vm.max_map_count and XLA fails to allocate (README, "XLA CPU crash").
+                jax.clear_caches()
                 with args.out.open("a") as f:
                     f.write(json.dumps(row) + "\n")
                 print(json.dumps(row), flush=True)
