@@ -55,6 +55,25 @@ def ghap_methods() -> dict[str, Callable]:
     return methods
 
 
+def config_method(spec: str) -> Callable:
+    """fn(scene, count) for a method named "ghap:field=value,...": ReduceConfig fields, and
+    GMRConfig fields as "gmr.field" (values parsed as float when they look like numbers),
+    e.g. "ghap:opacity=ink,weight=ink,gmr.cost=kl"."""
+    from ghap_jax import ReduceConfig, reduce
+
+    top, sub = {}, {}
+    for item in spec.split(":", 1)[1].split(","):
+        key, value = item.split("=")
+        try:
+            value = float(value) if "." in value or "e" in value.lower() else int(value)
+        except ValueError:
+            pass
+        (sub if key.startswith("gmr.") else top)[key.removeprefix("gmr.")] = value
+    base = ReduceConfig()
+    cfg = dataclasses.replace(base, gmr=dataclasses.replace(base.gmr, **sub), **top)
+    return lambda scene, count: reduce(scene, count=count, config=cfg)[0]
+
+
 def splat_transform_tool() -> Path:
     return SPLAT_TRANSFORM if SPLAT_TRANSFORM.is_file() else MAIN_TOOL
 
@@ -110,11 +129,19 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("/tmp/ghap_vs_splat/rows.jsonl"))
     p.add_argument("--tag", default="", help="suffix of the method names in --out")
     p.add_argument("--table", action="store_true", help="print the table of --out, run nothing")
+    p.add_argument("--scene-path", nargs="*", default=[], metavar="NAME=PATH",
+                   help="extra scenes by path (e.g. a trained lego)")
     args = p.parse_args()
+    for item in args.scene_path:
+        key, path = item.split("=", 1)
+        SCENES[key] = Path(path)
+        args.scenes.append(key)
     args.cache.mkdir(parents=True, exist_ok=True)
     if args.table:
         print(table([json.loads(x) for x in args.out.read_text().splitlines()]))
         return
+    import jax
+
     from ghap_jax.io import read_scene
     from ghap_jax.plan import target_count
     from ghap_jax.refine import evaluate_groups
@@ -137,11 +164,15 @@ def main() -> None:
                 if method in ST_FLAGS:
                     reduced = splat_transform(SCENES[name], count, ST_FLAGS[method], args.cache)
                 else:
-                    reduced = ghap[method](full, count)
+                    fn = config_method(method) if method.startswith("ghap:") else ghap[method]
+                    reduced = fn(full, count)
                 scores = {cell: evaluate_groups(reduced, v) for cell, v in views.items()}
                 row = {"scene": name, "ratio": rho, "method": label, "count": int(reduced.count),
                        "psnr": {c: round(s.psnr, 3) for c, s in scores.items()},
                        "ssim": {c: round(s.ssim, 4) for c, s in scores.items()}}
+                # Each method compiles its own programs; drop them, or a long run reaches
+                # vm.max_map_count and XLA fails to allocate (README, "XLA CPU crash").
+                jax.clear_caches()
                 with args.out.open("a") as f:
                     f.write(json.dumps(row) + "\n")
                 print(json.dumps(row), flush=True)

@@ -57,7 +57,7 @@ class Option(NamedTuple):
 def _appearance(value: str) -> dict[str, str]:
     blend = value == "blend"
     return {"colour": "blend" if blend else "nearest",
-            "opacity": "union" if blend else "nearest"}
+            "opacity": "graded" if blend else "nearest"}
 
 
 # Order matters where two options set one field: --opacity comes after --appearance.
@@ -80,10 +80,13 @@ OPTIONS: tuple[Option, ...] = (
     Option("--tol", "gmr.rtol", "relative objective change that stops a block (default 3e-3)",
            float),
     Option("--atol", "gmr.atol", "absolute tolerance", float),
+    Option("--init", "gmr.init", "starting components: kmeans++ (default; D^2 sampling), "
+           "random (the paper's uniform subset), farthest", choices=("kmeans++", "random",
+                                                                       "farthest")),
     Option("--seed", "seed", "GHAP initialisation, random baseline subset, significance orbit "
            "rig", int, methods=METHODS),
-    Option("--appearance", "colour", "blend (default): opacity-weighted colour, opacity "
-           "1 - prod(1 - alpha); nearest: copy the donor's (the reference)",
+    Option("--appearance", "colour", "blend (default): opacity-weighted colour, graded "
+           "opacity (see --opacity); nearest: copy the donor's (the reference)",
            choices=("nearest", "blend"), fields=_appearance),
     Option("--opacity", "opacity", "merged opacity, overriding --appearance: union "
            "1 - prod(1 - alpha) (default), ink (keeps the sum of opacity x projected area), "
