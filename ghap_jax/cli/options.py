@@ -88,11 +88,12 @@ OPTIONS: tuple[Option, ...] = (
     Option("--appearance", "colour", "blend (default): opacity-weighted colour, graded "
            "opacity (see --opacity); nearest: copy the donor's (the reference)",
            choices=("nearest", "blend"), fields=_appearance),
-    Option("--opacity", "opacity", "merged opacity, overriding --appearance: union "
-           "1 - prod(1 - alpha) (default), ink (keeps the sum of opacity x projected area), "
-           "coverage (union weighted by each member's share of the area), fit (the "
+    Option("--opacity", "opacity", "merged opacity, overriding --appearance: graded "
+           "(default; union for opaque clusters, ink for soft ones, by the most opaque "
+           "member), union 1 - prod(1 - alpha), ink (keeps the sum of opacity x projected "
+           "area), coverage (union weighted by each member's share of the area), fit (the "
            "L2-closest merged amplitude, capped at union), nearest",
-           choices=("nearest", "union", "ink", "coverage", "fit")),
+           choices=("graded", "union", "ink", "coverage", "fit", "nearest")),
     Option("--frobenius-unit", "gmr.frobenius_unit", "frobenius cost unit in block Gaussian "
            "sizes (default 4; 0: the scene's own units, as the released code)", float),
     Option("--weight", "weight", "clustering weight: opacity (default, the paper) or ink "
