@@ -138,9 +138,11 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--buffer-steps", type=int, default=300,
                         help="steps of each run of the buffers stage")
-    parser.add_argument("--reduce-opacity", default="union",
-                        choices=("nearest", "union", "ink", "coverage"),
-                        help="GHAP's opacity rule (ReduceConfig.opacity)")
+    from ghap_jax.plan import ReduceConfig
+
+    parser.add_argument("--reduce-opacity", default=ReduceConfig().opacity,
+                        choices=("graded", "union", "ink", "coverage", "fit", "nearest"),
+                        help="GHAP's opacity rule (ReduceConfig.opacity; default: its default)")
     parser.add_argument("--reduce-colour", default="blend", choices=("nearest", "blend"),
                         help="GHAP's colour rule (ReduceConfig.colour)")
     parser.add_argument("--min-opacity", type=float, default=0.0,
