@@ -388,11 +388,13 @@ def size_capacities(scene: Scene, cameras: Sequence[Camera],
 
     Rigs rendered with one shared capacity per size compile one renderer per size, instead
     of one per rig and size (the capacity is a static shape)."""
-    by_size: dict[tuple[int, int], list[Camera]] = {}
-    for cam in cameras:
-        by_size.setdefault((cam.width, cam.height), []).append(cam)
-    return {size: splat.estimate_capacity(scene, cams, config)
-            for size, cams in by_size.items()}
+    cameras = list(cameras)
+    # one count program for every size (the sizes are traced), then one capacity per size
+    needed = splat.needed_counts(scene, cameras, config)
+    by_size: dict[tuple[int, int], list[int]] = {}
+    for i, cam in enumerate(cameras):
+        by_size.setdefault((cam.width, cam.height), []).append(i)
+    return {size: splat.capacity_for(needed[rows], config) for size, rows in by_size.items()}
 
 
 def render_all(scene: Scene, cameras: Sequence[Camera], *,
@@ -714,13 +716,16 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
     views: list = []
     specs: list[_Spec] = []  # one per group (the capacity depends on the image size)
     group_of: list[int] = []
+    train_caps = size_capacities(scene, [c for g in groups for c in g.cameras], config.render)
     for gi, g in enumerate(groups):
+        first = g.cameras[0]
+        capacity = train_caps[(first.width, first.height)]
         if config.train_geometry:
-            capacity = splat.estimate_capacity(scene, g.cameras, config.render)
             views += list(g.cameras)
         else:
+            preps, _ = splat.prepare_cameras(scene, g.cameras, config=config.render,
+                                             capacity=capacity)
             capacity = None
-            preps, _ = splat.prepare_cameras(scene, g.cameras, config=config.render)
             views += preps
         specs.append(_Spec(lr_spec, float(config.dssim_weight), config.render, capacity,
                            float(config.anchor_weight)))

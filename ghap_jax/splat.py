@@ -216,8 +216,12 @@ def view_dirs(means: Array, camera: Camera) -> jax.Array:
 
 
 def project_geometry(means: Array, log_scales: Array, quats: Array, camera: Camera,
-                     config: RenderConfig = RenderConfig()) -> tuple[jax.Array, ...]:
+                     config: RenderConfig = RenderConfig(),
+                     size: tuple[Array, Array] | None = None) -> tuple[jax.Array, ...]:
     """EWA projection of the Gaussians' geometry.
+
+    `size`: the image's (width, height) when it is not the camera's static size (traced
+    values: one program serves every image size, see `needed_counts`).
 
     Returns:
       (uv (n, 2), conic (n, 3), depth (n,), cov2 (n, 3) as (a, b, c), valid (n,) bool).
@@ -230,8 +234,9 @@ def project_geometry(means: Array, log_scales: Array, quats: Array, camera: Came
     z = p[:, 2]
     valid = z > config.near
     zs = jnp.where(valid, z, 1.0)
-    lim_x = 1.3 * (camera.width / (2.0 * fx))
-    lim_y = 1.3 * (camera.height / (2.0 * fy))
+    width, height = (camera.width, camera.height) if size is None else size
+    lim_x = 1.3 * (width / (2.0 * fx))
+    lim_y = 1.3 * (height / (2.0 * fy))
     tx = jnp.clip(p[:, 0] / zs, -lim_x, lim_x) * zs
     ty = jnp.clip(p[:, 1] / zs, -lim_y, lim_y) * zs
     zero = jnp.zeros_like(zs)
@@ -270,19 +275,21 @@ def footprint_extent(cov2: Array, opacity: Array, config: RenderConfig) -> jax.A
     return ext * (1.0 + 1e-4) + 1e-3
 
 
-def project(scene: Scene, camera: Camera, config: RenderConfig = RenderConfig()) -> Projected:
+def project(scene: Scene, camera: Camera, config: RenderConfig = RenderConfig(),
+            size: tuple[Array, Array] | None = None) -> Projected:
     """Project a scene into a camera (differentiable w.r.t. every scene parameter).
 
     Args:
       scene: the scene (n Gaussians).
       camera: one camera.
       config: renderer settings.
+      size: (width, height) overriding the camera's static size (see `project_geometry`).
 
     Returns:
       `Projected` with leading axis n.
     """
     uv, conic, depth, cov2, valid = project_geometry(scene.means, scene.log_scales, scene.quats,
-                                                     camera, config)
+                                                     camera, config, size)
     opacity = jax.nn.sigmoid(jnp.asarray(scene.opacity_logits, jnp.float32))
     valid = valid & jnp.all(jnp.isfinite(uv), -1) & jnp.all(jnp.isfinite(conic), -1)
     if config.footprint == "opacity":
@@ -321,11 +328,16 @@ def _tile_rects(uv: Array, extent: Array, valid: Array, width: int, height: int,
     return x0, x1, y0, y1, count
 
 
-def count_needed(proj: Projected, camera: Camera, config: RenderConfig = RenderConfig()
-                 ) -> jax.Array:
-    """(2,) int32 intersections and chunks a camera needs (cheap; no sorting)."""
+def count_needed(proj: Projected, camera: Camera, config: RenderConfig = RenderConfig(),
+                 size: tuple[Array, Array] | None = None) -> jax.Array:
+    """(2,) int32 intersections and chunks a camera needs (cheap; no sorting).
+
+    With `size` (the image's traced width and height), the camera's static size is only a
+    canvas at least as large: tiles beyond the image get no footprint, so the counts equal
+    those of the image's own size."""
+    width, height = (camera.width, camera.height) if size is None else size
     x0, x1, y0, y1, count = _tile_rects(jax.lax.stop_gradient(proj.uv), proj.extent, proj.valid,
-                                    camera.width, camera.height, config.tile_size)
+                                        width, height, config.tile_size)
     ntx, nty = tile_grid(camera, config.tile_size)
     # Per-tile counts via a 2D difference array (exact, no enumeration).
     diff = jnp.zeros((nty + 1, ntx + 1), jnp.int32)
@@ -524,11 +536,32 @@ def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
     return new_carry, (color, log_t_kept)
 
 
+def _skip_unused(body, empty_out, n_tiles: int):
+    """`body(carry, xs)` (or `body(xs)` without carry) made to return `empty_out` at once for
+    a batch of unused chunk slots (tile index `n_tiles`; they come last, after every used
+    chunk), where it would compute the same zeros: the work follows the chunks a view
+    needs, not the capacity (usually ~2x larger). Under vmap both branches run (still
+    exact)."""
+
+    def run(*args):
+        tiles = args[-1][0]
+        return jax.lax.cond(tiles[0] < n_tiles, body, empty_out, *args)
+
+    return run
+
+
 def _core_forward(gathered, tiles, ntx, tile, batch, n_tiles):
     K, C, D = gathered.shape
     n_feat = D - 6
     n_pix = tile * tile
-    step = functools.partial(_forward_step, ntx=ntx, n_feat=n_feat, tile=tile)
+    used = functools.partial(_forward_step, ntx=ntx, n_feat=n_feat, tile=tile)
+
+    def unused(carry, xs):  # empty chunks composite nothing; the carry passes through
+        zero = jnp.zeros((batch, n_pix), gathered.dtype)
+        return carry, (jnp.zeros((batch, n_pix, n_feat), gathered.dtype), zero, zero,
+                       jnp.zeros((batch, n_pix, n_feat), gathered.dtype))
+
+    step = _skip_unused(used, unused, n_tiles)
     carry0 = (jnp.zeros(n_pix, gathered.dtype), jnp.zeros((n_pix, n_feat), gathered.dtype),
               jnp.asarray(-1, tiles.dtype))
     xs = (tiles.reshape(K // batch, batch), gathered.reshape(K // batch, batch, C, D))
@@ -602,7 +635,9 @@ def _core_bwd(ntx, tile, batch, n_tiles, res, cts):
     xs = (tiles.reshape(K // batch, batch), gathered.reshape(K // batch, batch, C, D),
           log_t_in.reshape(K // batch, batch, n_pix),
           color_before.reshape(K // batch, batch, n_pix, n_feat))
-    d_gathered = jax.lax.map(chunk_grads, xs).reshape(K, C, D)
+    skip = _skip_unused(chunk_grads, lambda xs: jnp.zeros((batch, C, D), gathered.dtype),
+                        n_tiles)
+    d_gathered = jax.lax.map(skip, xs).reshape(K, C, D)
     return d_gathered, None
 
 
@@ -704,6 +739,32 @@ def _needed_impl(scene: Scene, camera: Camera, config: RenderConfig) -> jax.Arra
 _needed_jit = jax.jit(_needed_impl, static_argnums=2)
 
 
+def _needed_canvas_impl(scene: Scene, canvas: Camera, size: Array,
+                        config: RenderConfig) -> jax.Array:
+    return count_needed(project(scene, canvas, config, (size[0], size[1])), canvas, config,
+                        (size[0], size[1]))
+
+
+_needed_canvas_jit = jax.jit(_needed_canvas_impl, static_argnums=3)
+
+CANVAS_STEP = 512  # px: the canvas side of `needed_counts` is a multiple of this
+
+
+def needed_counts(scene: Scene, cameras: Camera | Sequence[Camera],
+                  config: RenderConfig = RenderConfig()) -> np.ndarray:
+    """(m, 2) int intersections and chunks each camera needs, with one compiled program for
+    every image size up to the canvas (the largest side rounded up to `CANVAS_STEP`): the
+    image size is a traced value, so a rig of many sizes compiles the count once, not once
+    per size. Equal to `count_needed` at each camera's own size."""
+    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
+    if not cams:
+        return np.zeros((0, 2), np.int64)
+    side = _round_up(max(max(c.width, c.height) for c in cams), CANVAS_STEP)
+    return np.stack([np.asarray(_needed_canvas_jit(
+        scene, cam.replace(width=side, height=side),
+        jnp.asarray([cam.width, cam.height], jnp.int32), config)) for cam in cams])
+
+
 def estimate_capacity(scene: Scene, cameras: Camera | Sequence[Camera],
                       config: RenderConfig = RenderConfig()) -> Capacity:
     """Capacity that fits `scene` in every one of `cameras` (with headroom).
@@ -711,9 +772,7 @@ def estimate_capacity(scene: Scene, cameras: Camera | Sequence[Camera],
     Use it once before a loop over many cameras or optimisation steps so that every call
     shares one compiled shape.
     """
-    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
-    needed = [np.asarray(_needed_jit(scene, cam, config)) for cam in cams]
-    return capacity_for(np.stack(needed), config)
+    return capacity_for(needed_counts(scene, cameras, config), config)
 
 
 def fits(needed: Array, capacity: Capacity) -> bool:
