@@ -72,7 +72,7 @@ def test_unused_chunk_slots_change_neither_image_nor_gradients():
         weights = jnp.linspace(0.0, 1.0, img.size).reshape(img.shape)
         return jnp.sum(img * weights), img
 
-    grad = jax.value_and_grad(loss_and_image, argnums=(1, 2), has_aux=True)
+    grad = jax.jit(jax.value_and_grad(loss_and_image, argnums=(1, 2), has_aux=True))
     dc, op = jnp.asarray(room.sh_dc), jnp.asarray(room.opacity_logits)
     runs = [grad(splat.prepare(room, cam, config=cfg, capacity=cap), dc, op)
             for cap in (tight, roomy)]
