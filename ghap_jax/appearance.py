@@ -18,14 +18,19 @@ from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, Scene, covaria
 MAX_UNION_OPACITY = 0.99
 
 
+def _stds(log_scales: jax.Array) -> jax.Array:
+    """(n, 3) standard deviations, clamped as `covariances` clamps them, so hostile scales
+    cannot overflow to inf."""
+    return jnp.exp(jnp.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
+
+
 def projected_areas(log_scales: jax.Array) -> jax.Array:
     """(n,) mean projected area pi/3 (s1 s2 + s1 s3 + s2 s3) of 1-sigma ellipsoids.
 
     Args:
       log_scales: (n, 3) log standard deviations (scene units).
     """
-    # Clamped as `covariances` clamps them, so hostile scales cannot overflow to inf.
-    s = jnp.exp(jnp.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
+    s = _stds(log_scales)
     pairs = s[:, 0] * s[:, 1] + s[:, 0] * s[:, 2] + s[:, 1] * s[:, 2]
     return (jnp.pi / 3.0) * pairs
 
@@ -37,7 +42,7 @@ def cross_sections(log_scales: jax.Array) -> jax.Array:
     Args:
       log_scales: (n, 3) log standard deviations (scene units).
     """
-    s = jnp.exp(jnp.clip(log_scales, -LOG_SCALE_LIMIT, LOG_SCALE_LIMIT))
+    s = _stds(log_scales)
     return jnp.pi * (jnp.prod(s, -1) / jnp.min(s, -1))
 
 

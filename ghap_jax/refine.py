@@ -435,6 +435,12 @@ def size_capacities(scene: Scene, cameras: Sequence[Camera],
     return {size: splat.capacity_for(needed[rows], config) for size, rows in by_size.items()}
 
 
+def group_capacities(scene: Scene, groups: "ViewGroups",
+                     config: splat.RenderConfig = splat.RenderConfig()) -> Capacities:
+    """`size_capacities` over the cameras of every group of `groups`."""
+    return size_capacities(scene, [c for g in _as_groups(groups) for c in g.cameras], config)
+
+
 def render_all(scene: Scene, cameras: Sequence[Camera], *,
                background: Sequence[float] = (0.0, 0.0, 0.0),
                config: splat.RenderConfig = splat.RenderConfig(),
@@ -529,7 +535,7 @@ def evaluate_groups(scene: Scene, groups: "ViewGroups", *,
     if not groups:
         raise ValueError("no views to score")
     if capacities is None:
-        capacities = size_capacities(scene, [c for g in groups for c in g.cameras])
+        capacities = group_capacities(scene, groups)
     scores = [(evaluate(scene, g, background=background, with_lpips=with_lpips,
                         capacities=capacities), len(g)) for g in groups]
     return average_scores(scores, with_lpips)
@@ -754,7 +760,7 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
     views: list = []
     specs: list[_Spec] = []  # one per group (the capacity depends on the image size)
     group_of: list[int] = []
-    train_caps = size_capacities(scene, [c for g in groups for c in g.cameras], config.render)
+    train_caps = group_capacities(scene, groups, config.render)
     for gi, g in enumerate(groups):
         first = g.cameras[0]
         capacity = train_caps[(first.width, first.height)]
@@ -782,8 +788,8 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
     eval_steps, eval_psnr, val_psnr = [], [], []
     best = {"psnr": -math.inf, "params": params, "step": 0}
     # one renderer per scoring size for the whole run (opacities change: it may grow once)
-    score_caps = score_capacities if score_capacities is not None else size_capacities(
-        scene, [c for g in valid_g + heldout_g for c in g.cameras])
+    score_caps = score_capacities if score_capacities is not None else group_capacities(
+        scene, valid_g + heldout_g)
 
     def score(step: int) -> float | None:
         if not heldout_g and not valid_g:

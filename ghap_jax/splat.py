@@ -921,7 +921,7 @@ def _run_growing(call: Any, capacity: Capacity, config: RenderConfig,
             return out, capacity
         if attempt == max_retries:
             check_capacity(needed, capacity)  # raises
-        capacity = _grown(capacity, needed, config)
+        capacity = grow_capacity(capacity, needed, config)
     raise AssertionError("unreachable")
 
 
@@ -930,9 +930,6 @@ def grow_capacity(capacity: Capacity, needed: Array,
     """A capacity at least `capacity` that fits needed (2,) or (m, 2) (with headroom)."""
     return capacity_for(np.maximum(np.asarray(needed).reshape(-1, 2).max(axis=0),
                                    [capacity.intersections, capacity.chunks]), config)
-
-
-_grown = grow_capacity  # the internal name its callers here use
 
 
 # --------------------------------------------------------------------------- contributions
@@ -1079,7 +1076,7 @@ def prepare(scene: Scene, camera: Camera, *, config: RenderConfig = FINETUNE_CON
             return prep
         if attempt == max_retries:
             check_capacity(prep.bins.needed, capacity)  # raises
-        capacity = _grown(capacity, prep.bins.needed, config)
+        capacity = grow_capacity(capacity, prep.bins.needed, config)
     raise AssertionError("unreachable")
 
 
@@ -1099,7 +1096,7 @@ def prepare_cameras(scene: Scene, cameras: Sequence[Camera], *,
         for camera in cameras:
             prep = _prepare_jit(scene, camera, capacity, config)
             if not fits(prep.bins.needed, capacity):
-                capacity = _grown(capacity, prep.bins.needed, config)
+                capacity = grow_capacity(capacity, prep.bins.needed, config)
                 break
             preps.append(prep)
         else:

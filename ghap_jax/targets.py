@@ -15,7 +15,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 from ghap_jax import rigs
 from ghap_jax.cameras import CameraSet
 from ghap_jax.refine import (Capacities, Scores, Views, average_scores, evaluate_groups,
-                             size_capacities, teacher_rig_views)
+                             group_capacities, size_capacities, teacher_rig_views)
 from ghap_jax.scene import Scene
 
 VALIDATION_FOVS = (22.0, 85.0)   # wider than training's: early stopping favours other framings
@@ -124,7 +124,7 @@ def scoring_capacities(scene: Scene, targets: Targets) -> Capacities:
     """One renderer capacity per image size of every scoring view of `targets`: pass it to
     each `score_families` call of scenes with `scene`'s geometry (one compile per size)."""
     groups = targets.same_family + [v for g in targets.cross_family.values() for v in g]
-    return size_capacities(scene, [c for v in groups for c in v.cameras])
+    return group_capacities(scene, groups)
 
 
 def score_families(scene: Scene, targets: Targets, *,
