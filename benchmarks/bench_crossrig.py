@@ -49,6 +49,8 @@ def variants():
         "sampled+lr4+anchor": ("sampled", {**fast, "anchor_weight": 1.0}, False),
         "sampled+lr10": ("sampled", {k: 2.5 * v for k, v in fast.items()}, False),
         "sampled+lr4+geom": ("sampled", {**fast, "train_geometry": True}, False),
+        "sampled+geom": ("sampled", {"train_geometry": True}, False),
+        "sampled+geom+val": ("sampled", {"train_geometry": True, "eval_every": 50}, True),
     }
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ghap_jax.cameras import Camera, CameraFormatError
-from ghap_jax.refine import Views, image_views, missing_images, split_dataset
+from ghap_jax.refine import Views, dataset_missing, image_views
 from ghap_jax.scene import SH_C0, Scene, sh_rest_count
 
 MIN_VIEWS = 2  # one view to train on and one to hold out
@@ -70,11 +70,7 @@ def load_dataset(path: str | Path, *, downscale: int = 1,
       ValueError: too few views to hold some out.
     """
     path = Path(path)
-    listed, missing = 0, 0
-    for src in split_dataset(path):
-        if src is not None:
-            n, names = missing_images(src)
-            listed, missing = listed + n, missing + len(names)
+    listed, missing = dataset_missing(path)
     if skip_missing and listed - missing < MIN_VIEWS:
         # checked before any image is decoded: one to train on and one to hold out
         raise CameraFormatError(f"{path}: only {listed - missing} of {listed} views have an "

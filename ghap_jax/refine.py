@@ -248,6 +248,23 @@ def missing_images(path: str | Path, *, images: str | Path | None = None
     return len(rig), tuple(n for n, f in zip(rig.names, files) if f is None)
 
 
+def dataset_missing(dataset: str | Path) -> tuple[int, int]:
+    """(views listed, views whose image file is missing) over a dataset's splits.
+
+    Args:
+      dataset: anything `split_dataset` takes.
+
+    Raises:
+      CameraFormatError: unreadable cameras.
+    """
+    listed = missing = 0
+    for src in split_dataset(dataset):
+        if src is not None:
+            n, names = missing_images(src)
+            listed, missing = listed + n, missing + len(names)
+    return listed, missing
+
+
 def load_image_views(path: str | Path, *, images: str | Path | None = None,
                      background: Sequence[float] = (0.0, 0.0, 0.0), downscale: int = 1,
                      limit: int | None = None, every: int = 1,

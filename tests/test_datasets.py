@@ -70,3 +70,38 @@ def test_cli_train_says_how_many_frames_it_skipped(tmp_path, capsys):
     assert cli.main(["train", str(tmp_path / "empty"), str(out)]) == 1
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and "only 0 of 5 views have an image file" in err[0]
+
+
+def _tiny_scene(path) -> None:
+    """Eight small grey Gaussians near the origin, written as an INRIA .ply."""
+    from ghap_jax.io import write_scene
+    from ghap_jax.scene import Scene
+
+    rng = np.random.default_rng(0)
+    n = 8
+    write_scene(Scene(means=rng.normal(0, 0.3, (n, 3)).astype(np.float32),
+                      log_scales=np.full((n, 3), -2.0, np.float32),
+                      quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+                      opacity_logits=np.zeros(n, np.float32),
+                      sh_dc=np.zeros((n, 3), np.float32),
+                      sh_rest=np.zeros((n, 0, 3), np.float32)), path)
+
+
+@pytest.mark.parametrize("command", ["refine", "compact", "eval"])
+def test_cli_image_commands_skip_frames_without_an_image(tmp_path, capsys, command):
+    # refine, compact and eval --images load a capture as train does: missing frames are
+    # skipped with one line on stderr and counted in --json
+    capture, scene, out = tmp_path / "capture", tmp_path / "scene.ply", tmp_path / "out.ply"
+    _capture(capture, 10, set(range(10)) - {3, 6})
+    _tiny_scene(scene)
+    argv = {"refine": ["refine", scene, out, "--steps", "1"],
+            "compact": ["compact", scene, out, "--count", "4", "--steps", "1"],
+            "eval": ["eval", scene]}[command]
+    assert cli.main([str(a) for a in argv] + ["--images", str(capture), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "skipped 2 of 10 frames with no image" in captured.err.splitlines()
+    report = json.loads(captured.out)
+    assert report["skipped_frames"] == 2
+    views = (report["views"] if command == "eval"
+             else report["train_views"] + report["heldout_views"])
+    assert views == 8  # every frame with an image, none of the two without

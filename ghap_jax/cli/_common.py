@@ -104,6 +104,13 @@ def report_dropped(path: str | os.PathLike, dropped: int) -> None:
               "values (--on-invalid drop)", file=sys.stderr)
 
 
+def report_skipped(skipped: int, listed: int) -> None:
+    """Say on stderr how many listed frames of a photograph dataset had no image file
+    (they are skipped, as instant-ngp skips them)."""
+    if skipped:
+        print(f"skipped {skipped} of {listed} frames with no image", file=sys.stderr)
+
+
 def read_scene(path: str, on_invalid: str = "error"):
     """`ghap_jax.io.load_scene` with the --on-invalid policy; reports what it dropped."""
     from ghap_jax.io import load_scene

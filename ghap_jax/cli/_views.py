@@ -15,6 +15,7 @@ from ghap_jax.cli._common import (
     positive_int,
     print_json,
     progress_bar,
+    report_skipped,
     tqdm_bar,
     write_scene,
 )
@@ -92,6 +93,16 @@ def target_config(args: argparse.Namespace, views: int | None):
                         seed=getattr(args, "seed", None) or 0)
 
 
+def skipped_frames(images: str) -> int:
+    """How many frames the photograph dataset `images` lists with no image file; they are
+    skipped (as `train` skips them), and stderr says so."""
+    from ghap_jax.refine import dataset_missing
+
+    listed, missing = dataset_missing(images)
+    report_skipped(missing, listed)
+    return missing
+
+
 def targets(args: argparse.Namespace, teacher):
     """`targets.Targets` from --images (photographs; no cross-family rig) or from renders
     of `teacher` (data-free rigs, or --cameras)."""
@@ -100,9 +111,10 @@ def targets(args: argparse.Namespace, teacher):
     from ghap_jax.targets import Targets, teacher_targets
 
     if getattr(args, "images", None):
+        args.skipped_frames = skipped_frames(args.images)
         train, held = image_views(args.images, background=args.background,
                                   downscale=args.downscale, limit=args.views,
-                                  heldout=args.heldout)
+                                  heldout=args.heldout, skip_missing=True)
         return Targets(train=[train], same_family=[held], validation=[], cross_family={})
     cameras = load_cameras(args.cameras) if getattr(args, "cameras", None) else None
     with progress_bar("view", "teacher views") as progress:
@@ -175,6 +187,7 @@ def refine_stage(scene, targets, args, config) -> tuple:
         "train_sizes": sorted({(v.images.shape[2], v.images.shape[1])
                                for v in targets.train}),
         "background": list(args.background), "train_geometry": args.train_geometry,
+        "skipped_frames": getattr(args, "skipped_frames", 0),
         "refine_seconds": round(history.seconds + history.prepare_seconds, 3),
         "best_step": history.best_step,
         "loss_first": round(float(history.loss[:10].mean()), 5) if steps else None,

@@ -42,9 +42,10 @@ def _views_of(args: argparse.Namespace):
     from ghap_jax.refine import load_image_views, split_dataset, teacher_views
 
     if args.images:
+        args.skipped_frames = _views.skipped_frames(args.images)
         train_src, test_src = split_dataset(args.images)
         return load_image_views(test_src or train_src, background=args.background,
-                                downscale=args.downscale)
+                                downscale=args.downscale, skip_missing=True)
     reference = read_scene(args.reference)
     if args.cameras:
         rig = load_cameras(args.cameras)
@@ -92,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
               "views": len(views), "resolution": [views.cameras[0].width,
                                                   views.cameras[0].height],
               "background": list(args.background), "scores": scores, **families,
+              "skipped_frames": getattr(args, "skipped_frames", 0),
               "lpips_available": lpips_available(),
               "seconds": round(time.perf_counter() - t0, 3)}
     if args.json:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from ghap_jax.cli._common import (EXIT_OK, DataError, UsageError, add_force, add_json,
                                   check_output, parse_rgb, positive_int, print_json,
-                                  refusals)
+                                  refusals, report_skipped)
 
 DEFAULT_STEPS = 30_000
 
@@ -130,9 +130,7 @@ def run(args: argparse.Namespace) -> int:
     config = _config(args, background)
     with refusals(root):
         dataset = load_dataset(root, downscale=args.downscale, background=background)
-    if dataset.skipped:
-        print(f"skipped {dataset.skipped} of {dataset.listed} frames with no image",
-              file=sys.stderr)
+    report_skipped(dataset.skipped, dataset.listed)
     state = None
     if args.resume:
         try:
