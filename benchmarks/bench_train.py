@@ -119,7 +119,8 @@ def run_stage(stage: str, args: argparse.Namespace) -> dict:
 def _log(stage: str):
     def progress(step, total, loss, psnr, count):
         if step % 100 == 0 or step == total:
-            print(f"[{stage}] {step}/{total} loss {loss:.4f} psnr {psnr} n {count}",
+            shown = "-" if psnr is None else f"{psnr:.2f}"  # None: no evaluation yet
+            print(f"[{stage}] {step}/{total} loss {loss:.4f} psnr {shown} n {count}",
                   file=sys.stderr, flush=True)
     return progress
 
