@@ -50,6 +50,8 @@ def variants():
         "sampled+lr10": ("sampled", {k: 2.5 * v for k, v in fast.items()}, False),
         "sampled+lr4+geom": ("sampled", {**fast, "train_geometry": True}, False),
         "sampled+geom": ("sampled", {"train_geometry": True}, False),
+        "sampled-l2": ("sampled-l2", {}, False),
+        "sampled-l3": ("sampled-l3", {}, False),
         "sampled+geom+val": ("sampled", {"train_geometry": True, "eval_every": 50}, True),
     }
 
@@ -94,7 +96,9 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
                                                              seed=0).cameras)],
                     "same": [teacher_views(f, orbit_cameras(f, args.heldout, res, res,
                                                             seed=1).cameras)]}
-        cfg = rigs.RigConfig(resolution=res)
+        # "sampled-lK": the sampled rig with K image sizes (RigConfig.levels)
+        levels = int(kind.split("-l")[1]) if "-l" in kind else rigs.RigConfig().levels
+        cfg = rigs.RigConfig(resolution=res, levels=levels)
         val_cfg = rigs.RigConfig(resolution=res, fov_range_deg=(20, 85), zoom_range=(0.3, 1.3))
         return {"train": teacher_rig_views(f, rigs.sample_rig(f, args.views, cfg, seed=0)),
                 "same": teacher_rig_views(f, rigs.sample_rig(f, args.heldout, cfg, seed=1)),
@@ -156,9 +160,14 @@ def main() -> None:
                    help="folder keeping the reduced scenes and teacher renders")
     args = p.parse_args()
     print(f"# load {os.getloadavg()}", file=sys.stderr, flush=True)
+    import jax
+
     for scene in args.scenes:
         for variant in args.variants:
             print(json.dumps(run(scene, variant, args)), flush=True)
+            # every variant compiles its own renderers: free them, or a long run reaches
+            # vm.max_map_count and XLA fails to allocate (README, "Known problems")
+            jax.clear_caches()
 
 
 if __name__ == "__main__":

@@ -93,7 +93,7 @@ def run_stage(stage: str, args: argparse.Namespace) -> dict:
         detail["reduced"] = _scores(reduced, dataset, background)
         scene, hist = refine(reduced, dataset.train.images, dataset.train.cameras,
                              RefineConfig(steps=args.steps - half, background=background,
-                                          eval_every=0))
+                                          eval_every=0, train_geometry=args.train_geometry))
         detail["refine_seconds"] = round(hist.seconds, 1)
     else:
         from ghap_jax.plan import ReduceConfig
@@ -149,6 +149,8 @@ def main() -> None:
     parser.add_argument("--min-opacity", type=float, default=0.0,
                         help="drop Gaussians below this opacity before reducing "
                              "(ReduceAt.min_opacity; every method)")
+    parser.add_argument("--train-geometry", action="store_true",
+                        help="(post) also refine means, scales and rotations")
     parser.add_argument("--restart-lr", action="store_true",
                         help="restart the position learning-rate decay after the reduction")
     parser.add_argument("--tag", default="",

@@ -131,3 +131,18 @@ def test_existing_output_needs_force(tmp_path, sub_ply, capsys):
     assert run(*args) == 2 and out.read_bytes() == b"old"
     assert "--force" in capsys.readouterr().err
     assert run(*args, "--force") == 0 and read_scene(out).count == 3000
+
+
+@pytest.mark.parametrize("flag, trains", [([], True), (["--no-train-geometry"], False)])
+def test_refine_trains_geometry_unless_told_not_to(tmp_path, sub_ply, capsys, flag, trains):
+    # the CLI default trains every parameter (cross-family gains, RESULTS.md); the flag
+    # freezes means, scales and rotations as ALGORITHM.md's frozen mode does
+    out = tmp_path / "r.ply"
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--views", 2, "--steps", 3,
+               *SMALL, *flag, "--json") == 0
+    assert json.loads(capsys.readouterr().out)["train_geometry"] is trains
+    before, after = read_scene(sub_ply), read_scene(out)
+    assert not np.array_equal(before.sh_dc, after.sh_dc)
+    for name in ("means", "log_scales", "quats"):
+        same = np.array_equal(getattr(before, name), getattr(after, name))
+        assert same is not trains, name

@@ -43,8 +43,10 @@ def add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool =
         p.add_argument("--eval-every", type=int, default=0,
                        help="also score held-out views every K steps (default: only "
                             "before and after)")
-        p.add_argument("--train-geometry", action="store_true",
-                       help="also train means, scales and rotations (default: frozen)")
+        p.add_argument("--train-geometry", action=argparse.BooleanOptionalAction,
+                       default=True,
+                       help="also train means, scales and rotations (default: on; "
+                            "--no-train-geometry freezes them, as the paper's figure does)")
         if seed:
             p.add_argument("--seed", type=int, default=None, help="camera rig and order seed")
     add_json(p)
