@@ -52,6 +52,8 @@ def variants():
         "sampled+geom": ("sampled", {"train_geometry": True}, False),
         "sampled-l2": ("sampled-l2", {}, False),
         "sampled-l3": ("sampled-l3", {}, False),
+        "sampled-l2+geom": ("sampled-l2", {"train_geometry": True}, False),
+        "sampled-l3+geom": ("sampled-l3", {"train_geometry": True}, False),
         "sampled+geom+val": ("sampled", {"train_geometry": True, "eval_every": 50}, True),
     }
 
