@@ -38,8 +38,7 @@ def test_refine_teacher_json(tmp_path, sub_ply, capsys):
     assert report["heldout_views"] == 3 and report["resolution"] == [48, 48]
     assert report["after"]["psnr"] > report["before"]["psnr"]
     assert report["lpips_available"] in (True, False)
-    refined, original = read_scene(out), read_scene(sub_ply)
-    np.testing.assert_array_equal(refined.means, original.means)
+    assert read_scene(out).count == 3000  # geometry: see test_refine_trains_geometry_...
     assert [p.name for p in tmp_path.iterdir()] == ["r.ply"]
 
 
