@@ -53,7 +53,7 @@ class RigConfig:
 
     resolution: int = 256
     scale_range: tuple[float, float] = (0.5, 2.0)
-    levels: int = 4
+    levels: int = 2
     fov_range_deg: tuple[float, float] = (30.0, 70.0)
     zoom_range: tuple[float, float] = (0.15, 1.0)
     quantile: float = 0.95

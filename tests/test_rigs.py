@@ -60,7 +60,9 @@ def _inside_cameras(n: int = 24, size: int = 32, seed: int = 1) -> C.CameraSet:
 def test_sampled_rig_covers_sizes_fovs_and_distances():
     means = _ball()
     cfg = rigs.RigConfig(resolution=256)
-    assert cfg.sizes() == (128, 200, 320, 512)  # 0.5x .. 2x, geometric, multiples of 8
+    assert cfg.sizes() == (128, 512)  # the default: 0.5x and 2x
+    # more levels: geometric steps between them, rounded to multiples of 8
+    assert rigs.RigConfig(resolution=256, levels=4).sizes() == (128, 200, 320, 512)
     rig = rigs.sample_rig(means, 40, cfg, seed=3)
     sides = [c.width for c in rig]
     assert all(c.width == c.height for c in rig)
