@@ -95,9 +95,9 @@ def target_config(args: argparse.Namespace, views: int | None):
                         seed=getattr(args, "seed", None) or 0)
 
 
-def skipped_frames(images: str) -> int:
-    """How many frames the photograph dataset `images` lists with no image file; they are
-    skipped (as `train` skips them), and stderr says so."""
+def skipped_frames(images) -> int:
+    """How many frames the photograph dataset (or one camera file of it) `images` lists with
+    no image file; they are skipped (as `train` skips them), and stderr says so."""
     from ghap_jax.refine import dataset_missing
 
     listed, missing = dataset_missing(images)

@@ -42,8 +42,8 @@ def _views_of(args: argparse.Namespace):
     from ghap_jax.refine import load_image_views, split_dataset, teacher_views
 
     if args.images:
-        args.skipped_frames = _views.skipped_frames(args.images)
         train_src, test_src = split_dataset(args.images)
+        args.skipped_frames = _views.skipped_frames(test_src or train_src)  # the split scored
         return load_image_views(test_src or train_src, background=args.background,
                                 downscale=args.downscale, skip_missing=True)
     reference = read_scene(args.reference)
