@@ -42,7 +42,7 @@ def test_anchor_penalty_hand_computed():
 def donut_cross(donut):
     """A random 10% of the donut, data-free mixed-size teacher views, cross-family rigs."""
     small = _subset(donut, 0.1)
-    cfg = rigs.RigConfig(resolution=48)
+    cfg = rigs.RigConfig(resolution=48, levels=4)  # four sizes (the default has two)
     train = R.teacher_rig_views(donut, rigs.sample_rig(donut, 16, cfg, seed=0))
     cross_rigs = rigs.cross_family_rig(donut, 2, 48, seed=1000).values()
     # one renderer per image size: the tele and wide cells of a size share it
