@@ -21,6 +21,7 @@ import dataclasses
 import json
 import os
 import pickle
+import re
 import sys
 import tempfile
 import time
@@ -31,31 +32,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_quality import SCENES  # noqa: E402  (the same scene files)
 
 
-def variants():
-    """name -> (training rig kind, RefineConfig changes, use validation)."""
+def variant_settings(name: str) -> tuple[str, dict, bool]:
+    """(training rig kind, RefineConfig changes, use validation) of a variant named
+    KIND[+MOD...]: KIND is "orbit", "sampled" (the default sampled rig) or "sampled-lK" (the
+    sampled rig with K image sizes, `RigConfig.levels`); each MOD adds its changes: "geom"
+    trains geometry, "lr4" / "lr10" raise the appearance learning rates, "anchor" adds the
+    anchor penalty, "val" stops early on the validation rig (scored every 50 steps)."""
     from ghap_jax.refine import RefineConfig
 
     base = RefineConfig()
     fast = {"lr_sh_dc": 4 * base.lr_sh_dc, "lr_sh_rest": 4 * base.lr_sh_rest,
             "lr_opacity": 2 * base.lr_opacity}
-    return {
-        "orbit": ("orbit", {}, False),
-        "sampled": ("sampled", {}, False),
-        "sampled+anchor": ("sampled", {"anchor_weight": 1.0}, False),
-        "sampled+val": ("sampled", {"eval_every": 50}, True),
-        "sampled+anchor+val": ("sampled", {"anchor_weight": 1.0, "eval_every": 50}, True),
-        "sampled+lr4": ("sampled", fast, False),
-        "sampled+lr4+val": ("sampled", {**fast, "eval_every": 50}, True),
-        "sampled+lr4+anchor": ("sampled", {**fast, "anchor_weight": 1.0}, False),
-        "sampled+lr10": ("sampled", {k: 2.5 * v for k, v in fast.items()}, False),
-        "sampled+lr4+geom": ("sampled", {**fast, "train_geometry": True}, False),
-        "sampled+geom": ("sampled", {"train_geometry": True}, False),
-        "sampled-l2": ("sampled-l2", {}, False),
-        "sampled-l3": ("sampled-l3", {}, False),
-        "sampled-l2+geom": ("sampled-l2", {"train_geometry": True}, False),
-        "sampled-l3+geom": ("sampled-l3", {"train_geometry": True}, False),
-        "sampled+geom+val": ("sampled", {"train_geometry": True, "eval_every": 50}, True),
-    }
+    modifiers = {"geom": {"train_geometry": True}, "lr4": fast,
+                 "lr10": {k: 2.5 * v for k, v in fast.items()},
+                 "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50}}
+    kind, *mods = name.split("+")
+    if (not re.fullmatch(r"orbit|sampled(-l[1-9][0-9]*)?", kind)
+            or any(m not in modifiers for m in mods)):
+        raise ValueError(f"unknown variant {name!r}")
+    changes: dict = {}
+    for m in mods:
+        changes.update(modifiers[m])
+    return kind, changes, "val" in mods
+
+
+def _variant(name: str) -> str:
+    try:
+        variant_settings(name)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return name
 
 
 def _cached(path: Path, make):
@@ -66,6 +72,13 @@ def _cached(path: Path, make):
     with path.open("wb") as f:
         pickle.dump(value, f)
     return value
+
+
+def _levels(kind: str) -> int:
+    """Image sizes of a sampled rig kind ("sampled-lK": K; "sampled": the default)."""
+    from ghap_jax import rigs
+
+    return int(kind.split("-l")[1]) if "-l" in kind else rigs.RigConfig().levels
 
 
 def scene_data(scene_name: str, kind: str, args) -> dict:
@@ -98,22 +111,22 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
                                                              seed=0).cameras)],
                     "same": [teacher_views(f, orbit_cameras(f, args.heldout, res, res,
                                                             seed=1).cameras)]}
-        # "sampled-lK": the sampled rig with K image sizes (RigConfig.levels)
-        levels = int(kind.split("-l")[1]) if "-l" in kind else rigs.RigConfig().levels
-        cfg = rigs.RigConfig(resolution=res, levels=levels)
+        cfg = rigs.RigConfig(resolution=res, levels=_levels(kind))
         val_cfg = rigs.RigConfig(resolution=res, fov_range_deg=(20, 85), zoom_range=(0.3, 1.3))
         return {"train": teacher_rig_views(f, rigs.sample_rig(f, args.views, cfg, seed=0)),
                 "same": teacher_rig_views(f, rigs.sample_rig(f, args.heldout, cfg, seed=1)),
                 "validation": teacher_rig_views(f, rigs.sample_rig(f, args.heldout, val_cfg,
                                                                    seed=7))}
 
+    # cached under the resolved rig ("sampled" is "sampled-l2" while 2 is the default)
+    rig = kind if kind == "orbit" else f"sampled-l{_levels(kind)}"
     t0 = time.perf_counter()
-    views = _cached(cache / f"{tag}_{kind}_v{args.views}.pkl", train_rigs)
+    views = _cached(cache / f"{tag}_{rig}_v{args.views}.pkl", train_rigs)
     cross = _cached(cache / f"{tag}_cross{args.per_cell}.pkl", lambda: {
         k: teacher_rig_views(full_scene(), v)
         for k, v in rigs.cross_family_rig(full_scene(), args.per_cell, res, seed=1000).items()})
     cells = {"same-family": views["same"], **cross}
-    before = _cached(cache / f"{tag}_{kind}_v{args.views}_cross{args.per_cell}_before.pkl",
+    before = _cached(cache / f"{tag}_{rig}_v{args.views}_cross{args.per_cell}_before.pkl",
                      lambda: {k: evaluate_groups(reduced, g).psnr for k, g in cells.items()})
     return {"reduced": reduced, "views": views, "cells": cells, "before": before,
             "teacher_s": time.perf_counter() - t0}
@@ -122,7 +135,7 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
 def run(scene_name: str, variant: str, args) -> dict:
     from ghap_jax.refine import RefineConfig, evaluate_groups, refine_views
 
-    kind, changes, use_val = variants()[variant]
+    kind, changes, use_val = variant_settings(variant)
     data = scene_data(scene_name, kind, args)
     config = dataclasses.replace(RefineConfig(steps=args.steps, eval_every=0), **changes)
     t0 = time.perf_counter()
@@ -150,8 +163,8 @@ def run(scene_name: str, variant: str, args) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--scenes", nargs="+", default=["donut"], choices=list(SCENES))
-    p.add_argument("--variants", nargs="+", default=["orbit", "sampled"],
-                   choices=list(variants()))
+    p.add_argument("--variants", nargs="+", default=["orbit", "sampled"], type=_variant,
+                   help="KIND[+MOD...], see variant_settings (e.g. sampled-l4+geom+val)")
     p.add_argument("--ratio", type=float, default=0.1)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--views", type=int, default=48)

@@ -139,10 +139,10 @@ def main() -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--buffer-steps", type=int, default=300,
                         help="steps of each run of the buffers stage")
-    from ghap_jax.plan import ReduceConfig
+    from ghap_jax.plan import OPACITY_RULES, ReduceConfig
 
     parser.add_argument("--reduce-opacity", default=ReduceConfig().opacity,
-                        choices=("graded", "union", "ink", "coverage", "fit", "nearest"),
+                        choices=OPACITY_RULES,
                         help="GHAP's opacity rule (ReduceConfig.opacity; default: its default)")
     parser.add_argument("--reduce-colour", default="blend", choices=("nearest", "blend"),
                         help="GHAP's colour rule (ReduceConfig.colour)")

@@ -10,11 +10,15 @@ the quota of every block from a pluggable allocation (size-proportional by defau
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Literal, NamedTuple
+from typing import Callable, Literal, NamedTuple, get_args
 
 import numpy as np
 
 from ghap_jax import gmr, partition
+
+
+OpacityRule = Literal["graded", "union", "ink", "coverage", "fit", "nearest"]
+OPACITY_RULES: tuple[str, ...] = get_args(OpacityRule)  # the default first
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +78,7 @@ class ReduceConfig:
                                        init="kmeans++")
     partition: partition.PartitionConfig = partition.PartitionConfig()
     colour: Literal["nearest", "blend"] = "blend"
-    opacity: Literal["nearest", "union", "ink", "coverage", "fit", "graded"] = "graded"
+    opacity: OpacityRule = "graded"
     weight: Literal["opacity", "ink"] = "opacity"
     seed: int = 0
     batch_size: int = 256
@@ -87,9 +91,8 @@ class ReduceConfig:
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
             raise ValueError(f"colour must be 'nearest' or 'blend', got {self.colour!r}")
-        if self.opacity not in ("nearest", "union", "ink", "coverage", "fit", "graded"):
-            raise ValueError("opacity must be 'nearest', 'union', 'ink', 'coverage', 'fit' or "
-                             "'graded', "
+        if self.opacity not in OPACITY_RULES:
+            raise ValueError(f"opacity must be one of {', '.join(map(repr, OPACITY_RULES))}, "
                              f"got {self.opacity!r}")
         if self.weight not in ("opacity", "ink"):
             raise ValueError(f"weight must be 'opacity' or 'ink', got {self.weight!r}")

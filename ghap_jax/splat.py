@@ -732,13 +732,6 @@ def capacity_for(needed: Array, config: RenderConfig = RenderConfig()) -> Capaci
     return Capacity(intersections=isects, chunks=chunks)
 
 
-def _needed_impl(scene: Scene, camera: Camera, config: RenderConfig) -> jax.Array:
-    return count_needed(project(scene, camera, config), camera, config)
-
-
-_needed_jit = jax.jit(_needed_impl, static_argnums=2)
-
-
 def _needed_canvas_impl(scene: Scene, canvas: Camera, size: Array,
                         config: RenderConfig) -> jax.Array:
     return count_needed(project(scene, canvas, config, (size[0], size[1])), canvas, config,

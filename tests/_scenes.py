@@ -11,8 +11,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import functools
+
+import jax
 import numpy as np
 
+from ghap_jax import splat
 from ghap_jax.scene import Scene
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -157,3 +161,15 @@ def _reference(scene: Scene, camera, background):
 def psnr(a, b) -> float:
     mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
     return float("inf") if mse == 0 else 10 * np.log10(1.0 / mse)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _needed_at_own_size(scene, camera, config):
+    return splat.count_needed(splat.project(scene, camera, config), camera, config)
+
+
+def needed_at_own_size(scene: Scene, camera, config) -> np.ndarray:
+    """(2,) intersections and chunks `camera` needs, counted by a program of the camera's
+    own static size: the per-size reference for `splat.needed_counts` (one program for
+    every size, the size traced) and for capacity checks."""
+    return np.asarray(_needed_at_own_size(scene, camera, config))

@@ -15,6 +15,11 @@ from ghap_jax import splat
 from ghap_jax.scene import Scene
 
 try:
+    from tests._scenes import needed_at_own_size
+except ImportError:  # tests/ on sys.path instead of the repository root
+    from _scenes import needed_at_own_size
+
+try:
     from tests.test_rigs import _inside_cameras, _shell_scene
 except ImportError:  # tests/ on sys.path instead of the repository root
     from test_rigs import _inside_cameras, _shell_scene
@@ -51,7 +56,7 @@ def test_needed_counts_hand_computed_and_one_program_for_every_size():
     before = splat._needed_canvas_jit._cache_size()
     got = splat.needed_counts(room, cams, cfg)
     assert splat._needed_canvas_jit._cache_size() - before <= 1
-    want = np.stack([np.asarray(splat._needed_jit(room, c, cfg)) for c in cams])
+    want = np.stack([np.asarray(needed_at_own_size(room, c, cfg)) for c in cams])
     np.testing.assert_array_equal(got, want)
     assert splat.estimate_capacity(room, cams, cfg) == splat.capacity_for(want, cfg)
 
@@ -61,7 +66,7 @@ def test_unused_chunk_slots_change_neither_image_nor_gradients():
     room = _shell_scene(600)
     cam = _inside_cameras(1, size=32).cameras[0]
     cfg = splat.FINETUNE_CONFIG
-    needed = np.asarray(splat._needed_jit(room, cam, cfg))
+    needed = np.asarray(needed_at_own_size(room, cam, cfg))
     tight = splat.capacity_for(needed, cfg)
     roomy = splat.capacity_for(needed * 8, cfg)  # most chunk batches unused
     assert roomy.chunks >= 4 * tight.chunks

@@ -14,6 +14,11 @@ from ghap_jax import rigs
 from ghap_jax.scene import take
 
 try:
+    from tests._scenes import needed_at_own_size
+except ImportError:  # tests/ on sys.path instead of the repository root
+    from _scenes import needed_at_own_size
+
+try:
     from tests.test_rigs import _inside_cameras, _shell_scene
 except ImportError:  # tests/ on sys.path instead of the repository root
     from test_rigs import _inside_cameras, _shell_scene
@@ -106,7 +111,7 @@ def test_rigs_of_one_size_share_one_capacity_and_score_each_view_once():
     caps = R.size_capacities(room, cams + wide)
     assert set(caps) == {(24, 24), (32, 24)}
     # the shared capacity is the one that fits the most demanding camera of its size
-    needed = np.stack([np.asarray(splat._needed_jit(room, c, splat.RenderConfig()))
+    needed = np.stack([np.asarray(needed_at_own_size(room, c, splat.RenderConfig()))
                        for c in cams])
     assert caps[(24, 24)] == splat.capacity_for(needed)
     a, b = R.Views(*R.render_all(room, cams[:3])[:1], cams[:3]), R.Views(

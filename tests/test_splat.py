@@ -20,11 +20,11 @@ from ghap_jax.cameras import look_at, make_camera, orbit_cameras, stack_cameras
 from ghap_jax.scene import SH_C0, Scene
 
 try:
-    from tests._scenes import (BIKER, DONUT, SH3, load_ply_scene, psnr,
+    from tests._scenes import (BIKER, DONUT, SH3, load_ply_scene, needed_at_own_size, psnr,
                                reference_contributions, reference_render, subsample)
 except ImportError:  # tests/ on sys.path instead of the repository root
-    from _scenes import (BIKER, DONUT, SH3, load_ply_scene, psnr, reference_contributions,
-                         reference_render, subsample)
+    from _scenes import (BIKER, DONUT, SH3, load_ply_scene, needed_at_own_size, psnr,
+                         reference_contributions, reference_render, subsample)
 
 CONFIG = splat.RenderConfig()
 
@@ -66,7 +66,7 @@ def real_cases():
     for _, padded, cams in cases.values():
         cap = splat.capacity_for(np.maximum(
             [cap.intersections, cap.chunks],
-            np.asarray(splat._needed_jit(padded, cams[0], CONFIG)) * CONFIG.headroom), CONFIG)
+            np.asarray(needed_at_own_size(padded, cams[0], CONFIG)) * CONFIG.headroom), CONFIG)
     return cases, cap
 
 
@@ -509,7 +509,7 @@ def test_contributions_grow_a_too_small_capacity():
     scene = subsample(load_ply_scene(BIKER), CONTRIB_N, seed=3)
     cams = list(orbit_cameras(scene, 2, CONTRIB_W, CONTRIB_W, seed=4))
     tiny = splat.Capacity(intersections=64, chunks=CONFIG.chunk_batch)
-    assert not splat.fits(np.asarray(splat._needed_jit(scene, cams[0], CONFIG)), tiny)
+    assert not splat.fits(np.asarray(needed_at_own_size(scene, cams[0], CONFIG)), tiny)
     np.testing.assert_array_equal(np.asarray(splat.contributions(scene, cams, capacity=tiny)),
                                   np.asarray(splat.contributions(scene, cams)))
 
