@@ -32,12 +32,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_quality import SCENES  # noqa: E402  (the same scene files)
 
 
-def variant_settings(name: str) -> tuple[str, dict, bool]:
+def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]:
     """(training rig kind, RefineConfig changes, use validation) of a variant named
     KIND[+MOD...]: KIND is "orbit", "sampled" (the default sampled rig) or "sampled-lK" (the
     sampled rig with K image sizes, `RigConfig.levels`); each MOD adds its changes: "geom"
     trains geometry, "lr4" / "lr10" raise the appearance learning rates, "anchor" adds the
-    anchor penalty, "val" stops early on the validation rig (scored every 50 steps)."""
+    anchor penalty, "val" stops early on the validation rig (scored every 50 steps), "crop"
+    trains views larger than `resolution` on windows of that side (`RefineConfig.crop`)."""
     from ghap_jax.refine import RefineConfig
 
     base = RefineConfig()
@@ -45,7 +46,8 @@ def variant_settings(name: str) -> tuple[str, dict, bool]:
             "lr_opacity": 2 * base.lr_opacity}
     modifiers = {"geom": {"train_geometry": True}, "lr4": fast,
                  "lr10": {k: 2.5 * v for k, v in fast.items()},
-                 "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50}}
+                 "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50},
+                 "crop": {"crop": resolution}}
     kind, *mods = name.split("+")
     if (not re.fullmatch(r"orbit|sampled(-l[1-9][0-9]*)?", kind)
             or any(m not in modifiers for m in mods)):
@@ -135,7 +137,7 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
 def run(scene_name: str, variant: str, args) -> dict:
     from ghap_jax.refine import RefineConfig, evaluate_groups, refine_views
 
-    kind, changes, use_val = variant_settings(variant)
+    kind, changes, use_val = variant_settings(variant, args.resolution)
     data = scene_data(scene_name, kind, args)
     config = dataclasses.replace(RefineConfig(steps=args.steps, eval_every=0), **changes)
     t0 = time.perf_counter()

@@ -113,6 +113,14 @@ def resize(camera: Camera, width: int, height: int) -> Camera:
         width=int(width), height=int(height))
 
 
+def crop(camera: Camera, x0: int, y0: int, width: int, height: int) -> Camera:
+    """The window of `camera` whose top-left pixel is (x0, y0), `width` x `height` pixels:
+    the same pose and focal lengths, the principal point shifted (its pixels are exactly
+    those of the window of the full image)."""
+    return dataclasses.replace(camera, cx=camera.cx - x0, cy=camera.cy - y0,
+                               width=int(width), height=int(height))
+
+
 def stack_cameras(cameras: Sequence[Camera]) -> Camera:
     """One `Camera` whose array leaves carry a leading axis (for `jax.vmap`); sizes must agree."""
     sizes = {(c.width, c.height) for c in cameras}

@@ -32,6 +32,7 @@ from ghap_jax.cameras import (
     CameraFormatError,
     CameraSet,
     load_cameras,
+    crop,
     orbit_cameras,
     resize,
 )
@@ -70,6 +71,10 @@ class RefineConfig:
         `eval_every` steps, and the start) with the best validation PSNR (early stopping).
       render: renderer settings of the training renders ("max" footprint: bins stay valid
         while opacities change).
+      crop: 0, or a window side in px: a training view larger than it on a side is cut
+        into a 3 x 3 grid of overlapping windows (`window_views`) and each step that draws
+        the view trains on one window chosen at random. Large views keep their pixel scale
+        (what close-up and high-resolution viewers see) at the cost of a window.
     """
 
     steps: int = 1000
@@ -88,8 +93,11 @@ class RefineConfig:
     anchor_weight: float = 0.0
     keep_best: bool = True
     render: splat.RenderConfig = splat.FINETUNE_CONFIG
+    crop: int = 0
 
     def __post_init__(self) -> None:
+        if int(self.crop) != self.crop or self.crop < 0:
+            raise ValueError(f"crop must be 0 or a positive integer, got {self.crop}")
         if self.steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.steps}")
         if int(self.downscale) != self.downscale or self.downscale < 1:
@@ -169,6 +177,36 @@ def downscale_views(views: Views, factor: int) -> Views:
                                                                 factor)[..., 0]
     cams = tuple(_resize_exact(c, w, h, factor) for c in views.cameras)
     return Views(images, cams, alphas, views.names)
+
+
+WINDOW_GRID = 3  # windows per axis of a cropped view (overlapping where side < 3 x window)
+
+
+def window_views(views: Views, side: int) -> Views:
+    """Every view of `views` (one image size) as a `WINDOW_GRID` x `WINDOW_GRID` grid of
+    windows at most `side` px on a side, at offsets 0, (W - w) / 2 and W - w per axis (the
+    windows cover the image; the cameras are `cameras.crop` windows, pixel for pixel).
+
+    Returns:
+      `Views` of len(views) x WINDOW_GRID**2 windows, view by view (row-major within one
+      view), named "<view>@<x0>,<y0>".
+    """
+    first = views.cameras[0]
+    w, h = min(side, first.width), min(side, first.height)
+    xs = sorted({(first.width - w) * i // (WINDOW_GRID - 1) for i in range(WINDOW_GRID)})
+    ys = sorted({(first.height - h) * i // (WINDOW_GRID - 1) for i in range(WINDOW_GRID)})
+    names = views.names or tuple(str(i) for i in range(len(views)))
+    cams, images, alphas, labels = [], [], [], []
+    for i, cam in enumerate(views.cameras):
+        for y0 in ys:
+            for x0 in xs:
+                cams.append(crop(cam, x0, y0, w, h))
+                images.append(views.images[i, y0:y0 + h, x0:x0 + w])
+                if views.alphas is not None:
+                    alphas.append(views.alphas[i, y0:y0 + h, x0:x0 + w])
+                labels.append(f"{names[i]}@{x0},{y0}")
+    return Views(np.stack(images), tuple(cams), np.stack(alphas) if alphas else None,
+                 tuple(labels))
 
 
 def _resize_exact(camera: Camera, width: int, height: int, factor: int) -> Camera:
@@ -486,6 +524,26 @@ def render_all(scene: Scene, cameras: Sequence[Camera], *,
     return np.stack(images), np.stack(alphas)
 
 
+def compile_scoring(scene: Scene, cameras: Sequence[Camera], capacities: Capacities, *,
+                    background: Sequence[float] = (0.0, 0.0, 0.0),
+                    config: splat.RenderConfig = splat.RenderConfig(),
+                    with_lpips: bool = False) -> None:
+    """Compile ahead of time what `evaluate` runs for `scene` from `cameras`: the renderer
+    of each image size in `capacities` (`render_all` then uses those programs), the scores
+    and LPIPS. Thread-safe: the command line compiles a scene's scoring programs while the
+    teacher renders."""
+    firsts: dict[tuple[int, int], Camera] = {}
+    for cam in cameras:
+        firsts.setdefault((cam.width, cam.height), cam)
+    for (w, h), cam in firsts.items():
+        splat.compile_render(scene, cam, capacities[(w, h)], background=background,
+                             config=config)
+        rgb = jax.ShapeDtypeStruct((h, w, 3), jnp.float32)
+        _image_scores.lower(rgb, rgb, jax.ShapeDtypeStruct((h, w), jnp.float32)).compile()
+        if with_lpips:
+            metrics.compile_lpips(h, w)
+
+
 # --------------------------------------------------------------------------- evaluation
 
 class Scores(NamedTuple):
@@ -724,6 +782,20 @@ def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
                         validation=validation, key=key, progress=progress)
 
 
+def _training_entries(groups: list[Views], side: int) -> tuple[list[Views], list[np.ndarray]]:
+    """The groups a run trains on (a view larger than `side` > 0 replaced by its
+    `window_views`), and for each training view (in `groups` order) the indices of its
+    entries among theirs (itself, or its windows)."""
+    out, choices, at = [], [], 0
+    for g in groups:
+        entries = window_views(g, side) if side and max(g.images.shape[1:3]) > side else g
+        per = len(entries) // len(g)
+        choices += [at + per * i + np.arange(per) for i in range(len(g))]
+        out.append(entries)
+        at += len(entries)
+    return out, choices
+
+
 def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineConfig(), *,
                  heldout: ViewGroups | None = None, validation: ViewGroups | None = None,
                  key: jax.Array | None = None,
@@ -774,6 +846,7 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
             quats=config.lr_quats)
     lr_spec = tuple((k, float(lrs[k])) for k in names)
     t0 = time.perf_counter()
+    groups, choices = _training_entries(groups, config.crop)
     views: list = []
     specs: list[_Spec] = []  # one per group (the capacity depends on the image size)
     group_of: list[int] = []
@@ -796,7 +869,11 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
     params = {k: jnp.asarray(getattr(scene, k), jnp.float32) for k in names}
     start = {k: params[k] for k in ("sh_dc", "opacity_logits")}
     opt_state = _optimizer(lr_spec).init(params)
-    order = camera_order(key, len(views), config.steps)
+    order = camera_order(key, len(choices), config.steps)
+    # the window of a cropped view each step trains on (any of them, uniformly)
+    picks = np.asarray(jax.random.randint(jax.random.fold_in(key, 1), (config.steps,), 0,
+                                          2 ** 30))
+    entries = [int(choices[c][p % len(choices[c])]) for c, p in zip(order, picks)]
     target_dev = [jnp.asarray(t) for g in groups for t in g.images]
 
     def current(p: dict) -> Scene:
@@ -830,7 +907,7 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
     losses = np.zeros(config.steps, np.float32)
     traces0 = _TRACES[0]
     t1 = time.perf_counter()
-    for step, cam in enumerate(order, start=1):
+    for step, cam in enumerate(entries, start=1):
         gi = group_of[cam]
         new_params, new_state, loss, needed = _train_step(
             params, opt_state, views[cam], target_dev[cam], background, specs[gi], start)

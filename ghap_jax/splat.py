@@ -900,6 +900,16 @@ def render_with_capacity(scene: Scene, camera: Camera, *, background: Array = (0
                         config, max_retries)
 
 
+def compile_render(scene: Scene, camera: Camera, capacity: Capacity, *,
+                   background: Array = (0.0, 0.0, 0.0),
+                   config: RenderConfig = RenderConfig()) -> None:
+    """Compile ahead of time the program `render_with_capacity` runs for scenes shaped like
+    `scene`, cameras of `camera`'s size and `capacity` (JAX keeps it, so that render starts
+    at once). Thread-safe: callers overlap compiling with rendering other sizes."""
+    _render_jit.lower(scene, camera, jnp.asarray(background, jnp.float32), capacity,
+                      config).compile()
+
+
 def _run_growing(call: Any, capacity: Capacity, config: RenderConfig,
                  max_retries: int) -> tuple[Any, Capacity]:
     """Run `call(capacity) -> (result, needed)`, growing the capacity until it fits.

@@ -13,9 +13,10 @@ import dataclasses
 from typing import Any, Callable, NamedTuple, Sequence
 
 from ghap_jax import rigs
-from ghap_jax.cameras import CameraSet
-from ghap_jax.refine import (Capacities, Scores, Views, average_scores, evaluate_groups,
-                             group_capacities, size_capacities, teacher_rig_views)
+from ghap_jax.cameras import Camera, CameraSet
+from ghap_jax.refine import (Capacities, Scores, Views, average_scores, compile_scoring,
+                             evaluate_groups, group_capacities, size_capacities,
+                             teacher_rig_views)
 from ghap_jax.scene import Scene
 
 VALIDATION_FOVS = (22.0, 85.0)   # wider than training's: early stopping favours other framings
@@ -64,11 +65,54 @@ class Targets(NamedTuple):
     cross_family: dict[str, list[Views]]
 
 
+class Rigs(NamedTuple):
+    """The cameras of every rig a compaction is trained and scored on (`target_rigs`)."""
+
+    train: CameraSet
+    same_family: CameraSet
+    validation: CameraSet
+    cross_family: dict[str, CameraSet]
+
+    def scoring_cameras(self) -> list[Camera]:
+        """The cameras `score_families` renders: same-family, then every cross cell."""
+        return [c for rig in (self.same_family, *self.cross_family.values())
+                for c in rig.cameras]
+
+
+def target_rigs(teacher: Scene, config: TargetConfig = TargetConfig(), *,
+                cameras: CameraSet | None = None) -> Rigs:
+    """The rigs of `teacher_targets` (deterministic: cameras only, nothing rendered).
+
+    Args:
+      teacher: the full scene (the data-free rigs frame its Gaussian centres).
+      config: counts and sizes.
+      cameras: the scene's cameras (INRIA cameras.json, COLMAP, NeRF), or None (data-free).
+    """
+    res = max(8, config.resolution // config.downscale)
+    if cameras is None:
+        cfg = rigs.RigConfig(resolution=res)
+        train = rigs.sample_rig(teacher, config.views, cfg, seed=config.seed)
+        same = rigs.sample_rig(teacher, config.heldout, cfg, seed=config.seed + 1)
+        val_cfg = dataclasses.replace(cfg, fov_range_deg=VALIDATION_FOVS,
+                                      zoom_range=VALIDATION_ZOOMS)
+        val = rigs.sample_rig(teacher, config.validation, val_cfg, seed=config.seed + 7)
+        return Rigs(train, same, val, rigs.cross_family_rig(teacher, config.per_cell, res))
+    cap = 2 * config.resolution
+    train, same = rigs.camera_rig(cameras, max_side=cap, downscale=config.downscale,
+                                  seed=config.seed)
+    between = rigs.between_poses(list(train.cameras), config.validation, seed=config.seed + 7)
+    val = CameraSet(tuple(between), tuple(f"val_{i:02d}" for i in range(len(between))))
+    cross = rigs.camera_cross_family_rig(cameras, max_side=cap, downscale=config.downscale,
+                                         novel=config.per_cell * 2)
+    return Rigs(train, same, val, cross)
+
+
 def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
                     cameras: CameraSet | None = None,
                     background: Sequence[float] = (0.0, 0.0, 0.0),
                     scoring_only: bool = False,
-                    progress: Callable[[int, int], None] | None = None) -> Targets:
+                    progress: Callable[[int, int], None] | None = None,
+                    prebuilt: Rigs | None = None) -> Targets:
     """Render the teacher from every rig a compaction is trained and scored on.
 
     Args:
@@ -79,39 +123,23 @@ def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
       scoring_only: render only the held-out and cross-family rigs (`eval`); `train` and
         `validation` are then empty.
       progress: called as progress(views rendered, views to render) after each rig.
+      prebuilt: `target_rigs(teacher, config, cameras=cameras)` when the caller has built it
+        already (`cameras` is then not used).
     """
     done = [0, 0]
-    capacities: Capacities = {}  # shared by every rig: one renderer per image size
+    shared: Capacities = {}  # shared by every rig: one renderer per image size
 
     def render(rig: CameraSet) -> list[Views]:
-        views = teacher_rig_views(teacher, rig, background=background, capacities=capacities)
+        views = teacher_rig_views(teacher, rig, background=background, capacities=shared)
         done[0] += len(rig)
         if progress is not None:
             progress(done[0], done[1])
         return views
 
     skip = lambda rig: [] if scoring_only or not len(rig) else render(rig)  # noqa: E731
-    res = max(8, config.resolution // config.downscale)
-    if cameras is None:
-        cfg = rigs.RigConfig(resolution=res)
-        train = rigs.sample_rig(teacher, config.views, cfg, seed=config.seed)
-        same = rigs.sample_rig(teacher, config.heldout, cfg, seed=config.seed + 1)
-        val_cfg = dataclasses.replace(cfg, fov_range_deg=VALIDATION_FOVS,
-                                      zoom_range=VALIDATION_ZOOMS)
-        val = rigs.sample_rig(teacher, config.validation, val_cfg, seed=config.seed + 7)
-        cross = rigs.cross_family_rig(teacher, config.per_cell, res)
-    else:
-        cap = 2 * config.resolution
-        train, same = rigs.camera_rig(cameras, max_side=cap, downscale=config.downscale,
-                                      seed=config.seed)
-        between = rigs.between_poses(list(train.cameras), config.validation,
-                                     seed=config.seed + 7)
-        val = CameraSet(tuple(between), tuple(f"val_{i:02d}" for i in range(len(between))))
-        cross = rigs.camera_cross_family_rig(cameras, max_side=cap,
-                                             downscale=config.downscale,
-                                             novel=config.per_cell * 2)
+    train, same, val, cross = prebuilt or target_rigs(teacher, config, cameras=cameras)
     rendered = [same, *cross.values()] + ([] if scoring_only else [train, val])
-    capacities.update(size_capacities(teacher, [c for rig in rendered for c in rig.cameras]))
+    shared.update(size_capacities(teacher, [c for rig in rendered for c in rig.cameras]))
     done[1] = sum(len(rig) for rig in rendered)
     if progress is not None:
         progress(0, done[1])
@@ -125,6 +153,20 @@ def scoring_capacities(scene: Scene, targets: Targets) -> Capacities:
     each `score_families` call of scenes with `scene`'s geometry (one compile per size)."""
     groups = targets.same_family + [v for g in targets.cross_family.values() for v in g]
     return group_capacities(scene, groups)
+
+
+def compile_scene_scoring(scene: Scene, prebuilt: Rigs, *,
+                          background: Sequence[float] = (0.0, 0.0, 0.0),
+                          with_lpips: bool = False) -> Capacities:
+    """Compile ahead of time the programs `score_families` runs for `scene` on the scoring
+    rigs of `prebuilt`. Thread-safe: the command line runs it while the teacher renders.
+
+    Returns:
+      the capacities they were compiled for (those `scoring_capacities` computes)."""
+    cams = prebuilt.scoring_cameras()
+    capacities = size_capacities(scene, cams)
+    compile_scoring(scene, cams, capacities, background=background, with_lpips=with_lpips)
+    return capacities
 
 
 def score_families(scene: Scene, targets: Targets, *,

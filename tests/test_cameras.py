@@ -67,6 +67,19 @@ def test_resize_scales_intrinsics():
     np.testing.assert_allclose(uv2, uv / 2, rtol=1e-6)
 
 
+def test_crop_shifts_the_principal_point_only():
+    cam = C.make_camera(np.eye(3), [0, 0, 3], 100, 110, 64, 48, cx=30, cy=20)
+    win = C.crop(cam, 16, 8, 32, 24)
+    assert (win.width, win.height) == (32, 24)
+    np.testing.assert_allclose([win.fx, win.fy, win.cx, win.cy], [100, 110, 14, 12])
+    np.testing.assert_array_equal(np.asarray(win.R), np.asarray(cam.R))
+    # a world point lands on the window's pixel that is the full image's pixel - (x0, y0)
+    pt = np.array([[0.3, -0.2, 1.0]])
+    uv, _ = _project(cam, pt)
+    uv2, _ = _project(win, pt)
+    np.testing.assert_allclose(uv2, uv - np.array([16, 8]), rtol=1e-6)
+
+
 def test_inria_cameras_round_trip(tmp_path):
     rig = _rig()
     path = tmp_path / "cameras.json"

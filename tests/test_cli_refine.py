@@ -145,3 +145,21 @@ def test_refine_trains_geometry_unless_told_not_to(tmp_path, sub_ply, capsys, fl
     for name in ("means", "log_scales", "quats"):
         same = np.array_equal(getattr(before, name), getattr(after, name))
         assert same is not trains, name
+
+
+@pytest.mark.parametrize("flag, crop", [([], 48), (["--crop", "16"], 16), (["--crop", "0"], 0)])
+def test_refine_crops_teacher_views_to_the_reference_side(tmp_path, sub_ply, capsys, flag,
+                                                          crop):
+    out = tmp_path / "r.ply"
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--views", 2, "--steps", 2,
+               *SMALL, *flag, "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["crop"] == crop and report["resolution"] == [48, 48]
+
+
+def test_refine_refuses_a_negative_crop(tmp_path, sub_ply, capsys):
+    out = tmp_path / "r.ply"
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--steps", 1, *SMALL,
+               "--crop", "-1") == 2
+    err = capsys.readouterr().err.strip()
+    assert "crop" in err and len(err.splitlines()) == 1 and not out.exists()

@@ -129,3 +129,24 @@ def test_rigs_of_one_size_share_one_capacity_and_score_each_view_once():
         R.evaluate_groups(small, [a, b]).psnr, abs=1e-3)
     assert got["cross_family"]["two"]["psnr"] == pytest.approx(
         R.evaluate(small, b).psnr, abs=1e-3)
+
+
+def test_scoring_programs_compiled_ahead_are_the_ones_scoring_runs(donut):
+    from ghap_jax.profiling import CompileLog
+    from ghap_jax.targets import (TargetConfig, compile_scene_scoring, scoring_capacities,
+                                  target_rigs, teacher_targets)
+
+    config = TargetConfig(views=4, heldout=2, validation=2, per_cell=1, resolution=32)
+    prebuilt = target_rigs(donut, config)
+    targets = teacher_targets(donut, config, prebuilt=prebuilt)
+    # the prebuilt rigs are the ones rendered (same cameras, in order)
+    assert [v.names for v in targets.same_family] == [
+        g.names for g in rigs.group_by_size(prebuilt.same_family)]
+    assert list(targets.cross_family) == list(prebuilt.cross_family)
+    small = _subset(donut, 0.1)
+    caps = compile_scene_scoring(small, prebuilt, with_lpips=False)
+    assert caps == scoring_capacities(small, targets)
+    views = targets.same_family + [v for g in targets.cross_family.values() for v in g]
+    with CompileLog() as log:
+        R.evaluate_groups(small, views, capacities=dict(caps))
+    assert log.counts["compile"] == 0  # nothing left to compile (or to load)

@@ -101,6 +101,58 @@ def test_train_geometry_moves_geometry(donut_setup):
     assert hist.traces <= 2  # one, plus one if a camera overflowed the capacity
 
 
+def test_window_views_tile_each_image(donut_setup):
+    _, train, _ = donut_setup
+    views = R.Views(train.images[:2], train.cameras[:2], train.alphas[:2], ("a", "b"))
+    wins = R.window_views(views, 32)
+    assert len(wins) == 2 * 9 and wins.images.shape == (18, 32, 32, 3)
+    assert wins.names[:3] == ("a@0,0", "a@8,0", "a@16,0") and wins.names[9] == "b@0,0"
+    covered = np.zeros((2, SIZE, SIZE), bool)
+    for i, name in enumerate(wins.names):
+        view = "ab".index(name[0])
+        x0, y0 = (int(v) for v in name.split("@")[1].split(","))
+        np.testing.assert_array_equal(wins.images[i], train.images[view, y0:y0 + 32,
+                                                                   x0:x0 + 32])
+        np.testing.assert_array_equal(wins.alphas[i], train.alphas[view, y0:y0 + 32,
+                                                                   x0:x0 + 32])
+        assert float(wins.cameras[i].cx) == pytest.approx(float(train.cameras[view].cx) - x0)
+        covered[view, y0:y0 + 32, x0:x0 + 32] = True
+    assert covered.all()
+    # a side at least the image's keeps the whole view, once
+    assert len(R.window_views(views, SIZE)) == 2
+
+
+def test_window_renders_match_the_full_render(donut_setup):
+    small, train, _ = donut_setup
+    views = R.Views(train.images[:1], train.cameras[:1])
+    full, _ = R.render_all(small, views.cameras)
+    wins = R.window_views(R.Views(full, views.cameras), 24)
+    got, _ = R.render_all(small, wins.cameras)
+    # the same pixels up to the 1.3 tan(fov) clamp of the EWA Jacobian, which is centred on
+    # each window's principal point: it moves only Gaussians centred far outside a window
+    err = np.mean((got - wins.images) ** 2, axis=(1, 2, 3))
+    assert np.all(-10 * np.log10(np.maximum(err, 1e-12)) > 50)
+
+
+def test_crop_trains_on_windows_of_large_views_only(donut_setup, monkeypatch):
+    small, train, _ = donut_setup
+    shapes = []
+
+    def recording(*args, **kwargs):  # runs once per trace: the trained target sizes
+        shapes.append(args[3].shape)
+        return R.train_step(*args, **kwargs)
+
+    monkeypatch.setattr(R, "_train_step", jax.jit(recording, static_argnums=(5,)))
+    small_views = R.downscale_views(R.Views(train.images[3:5], train.cameras[3:5]), 2)
+    groups = [R.Views(train.images[:3], train.cameras[:3]), small_views]
+    _, hist = R.refine_views(small, groups, R.RefineConfig(steps=10, eval_every=0, crop=32))
+    assert np.all(np.isfinite(hist.loss)) and hist.traces == 2  # one per trained size
+    assert set(shapes) == {(32, 32, 3), (SIZE // 2, SIZE // 2, 3)}
+    assert sorted(set(hist.cameras.tolist())) == [0, 1, 2, 3, 4]  # the views, not windows
+    with pytest.raises(ValueError, match="crop"):
+        R.RefineConfig(crop=-1)
+
+
 def test_downscale_images_and_views():
     img = np.arange(4 * 6 * 1, dtype=np.float32).reshape(1, 4, 6, 1)
     small = R.downscale_images(img, 2)

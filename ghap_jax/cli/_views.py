@@ -24,7 +24,7 @@ DEFAULT_VIEWS = 48        # data-free teacher views for training
 DEFAULT_HELDOUT = 12      # held-out views (never trained on)
 DEFAULT_RESOLUTION = 256  # reference image side (before --downscale); rigs use 0.5x-2x
 DEFAULT_STEPS = 1000
-COMPACT_STEPS = 300  # biker rho 0.1: +2.9 dB held-out after 100 steps (RESULTS_compact.md)
+COMPACT_STEPS = 450  # on --crop windows; cross-family gains above 300 whole-view steps
 
 
 def add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool = True) -> None:
@@ -47,6 +47,11 @@ def add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool =
                        default=True,
                        help="also train means, scales and rotations (default: on; "
                             "--no-train-geometry freezes them, as the paper's figure does)")
+        p.add_argument("--crop", type=int, default=None, metavar="PX",
+                       help="train teacher views larger than PX on a side on PX-square "
+                            "windows of them, one window per step (default: --resolution / "
+                            "--downscale, so the 2x views cost a quarter; 0: whole views; "
+                            "with --images the default is 0)")
         if seed:
             p.add_argument("--seed", type=int, default=None, help="camera rig and order seed")
     add_json(p)
@@ -105,12 +110,18 @@ def skipped_frames(images) -> int:
     return missing
 
 
-def targets(args: argparse.Namespace, teacher):
+def targets(args: argparse.Namespace, teacher, student=None):
     """`targets.Targets` from --images (photographs; no cross-family rig) or from renders
-    of `teacher` (data-free rigs, or --cameras)."""
+    of `teacher` (data-free rigs, or --cameras). Given `student` (the scene to refine), its
+    scoring programs compile on another thread while the teacher renders; the capacities
+    they were compiled for are kept in `args.scoring_capacities` for `refine_stage`."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from ghap_jax.cameras import load_cameras
+    from ghap_jax.metrics import lpips_available
     from ghap_jax.refine import image_views
-    from ghap_jax.targets import Targets, teacher_targets
+    from ghap_jax.targets import (Targets, compile_scene_scoring, target_rigs,
+                                  teacher_targets)
 
     if getattr(args, "images", None):
         args.skipped_frames = skipped_frames(args.images)
@@ -119,9 +130,27 @@ def targets(args: argparse.Namespace, teacher):
                                   heldout=args.heldout, skip_missing=True)
         return Targets(train=[train], same_family=[held], validation=[], cross_family={})
     cameras = load_cameras(args.cameras) if getattr(args, "cameras", None) else None
-    with progress_bar("view", "teacher views") as progress:
-        return teacher_targets(teacher, target_config(args, args.views), cameras=cameras,
-                               background=args.background, progress=progress)
+    config = target_config(args, args.views)
+    prebuilt = target_rigs(teacher, config, cameras=cameras)
+    with progress_bar("view", "teacher views") as progress, ThreadPoolExecutor(1) as pool:
+        # the compiler runs on one core while the teacher's renders use the rest; a failure
+        # there resurfaces (and is reported) when scoring compiles the same program
+        ahead = None if student is None else pool.submit(
+            compile_scene_scoring, student, prebuilt, background=args.background,
+            with_lpips=lpips_available())
+        got = teacher_targets(teacher, config, background=args.background,
+                              progress=progress, prebuilt=prebuilt)
+    if ahead is not None and ahead.exception() is None:
+        args.scoring_capacities = ahead.result()
+    return got
+
+
+def default_crop(args: argparse.Namespace) -> int:
+    """--crop, or its default: the reference side for teacher targets, 0 for photographs
+    (whose windows were not measured)."""
+    if args.crop is not None:
+        return args.crop
+    return 0 if getattr(args, "images", None) else orbit_size(args)
 
 
 def refine_config(args: argparse.Namespace, steps: int):
@@ -131,7 +160,7 @@ def refine_config(args: argparse.Namespace, steps: int):
     try:
         return RefineConfig(steps=steps, train_geometry=args.train_geometry,
                             eval_every=max(args.eval_every, 0), background=args.background,
-                            seed=args.seed or 0)
+                            seed=args.seed or 0, crop=default_crop(args))
     except ValueError as err:
         raise UsageError(str(err)) from None
 
@@ -172,7 +201,7 @@ def refine_stage(scene, targets, args, config) -> tuple:
     steps = config.steps
     first = targets.train[0].cameras[0]
     # before and after share one renderer per scoring size (same Gaussian count)
-    caps = scoring_capacities(scene, targets)
+    caps = getattr(args, "scoring_capacities", None) or scoring_capacities(scene, targets)
     with progress_bar("view", "scoring the reduced scene") as bar:
         before = score_families(scene, targets, background=args.background, with_lpips=lp,
                                 capacities=caps, progress=bar)
@@ -189,6 +218,7 @@ def refine_stage(scene, targets, args, config) -> tuple:
         "train_sizes": sorted({(v.images.shape[2], v.images.shape[1])
                                for v in targets.train}),
         "background": list(args.background), "train_geometry": args.train_geometry,
+        "crop": config.crop,
         "skipped_frames": getattr(args, "skipped_frames", 0),
         "refine_seconds": round(history.seconds + history.prepare_seconds, 3),
         "best_step": history.best_step,

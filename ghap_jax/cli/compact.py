@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     t_reduce = time.perf_counter() - t0
     t1 = time.perf_counter()
     args.views = None if args.images else args.teacher_views
-    targets = _views.targets(args, scene)
+    targets = _views.targets(args, scene, reduced)
     t_targets = time.perf_counter() - t1
     refined, _, fields = _views.refine_stage(reduced, targets, args, refine_config)
     summary = (f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "

@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     scene = read_scene(args.input)
     teacher = read_scene(args.teacher) if args.teacher else None
-    targets = _views.targets(args, teacher)
+    targets = _views.targets(args, teacher, scene)
     t_targets = time.perf_counter() - t0
     refined, _, fields = _views.refine_stage(scene, targets, args, config)
     summary = (f"{inp} -> {out}: {scene.count:,} Gaussians refined for {args.steps} steps on "
