@@ -527,15 +527,18 @@ def render_all(scene: Scene, cameras: Sequence[Camera], *,
 def compile_scoring(scene: Scene, cameras: Sequence[Camera], capacities: Capacities, *,
                     background: Sequence[float] = (0.0, 0.0, 0.0),
                     config: splat.RenderConfig = splat.RenderConfig(),
-                    with_lpips: bool = False) -> None:
+                    with_lpips: bool = False,
+                    stop: Callable[[], bool] | None = None) -> None:
     """Compile ahead of time what `evaluate` runs for `scene` from `cameras`: the renderer
     of each image size in `capacities` (`render_all` then uses those programs), the scores
     and LPIPS. Thread-safe: the command line compiles a scene's scoring programs while the
-    teacher renders."""
+    teacher renders. `stop()` is asked before each size; True ends the work there."""
     firsts: dict[tuple[int, int], Camera] = {}
     for cam in cameras:
         firsts.setdefault((cam.width, cam.height), cam)
     for (w, h), cam in firsts.items():
+        if stop is not None and stop():
+            return
         splat.compile_render(scene, cam, capacities[(w, h)], background=background,
                              config=config)
         rgb = jax.ShapeDtypeStruct((h, w, 3), jnp.float32)

@@ -157,15 +157,18 @@ def scoring_capacities(scene: Scene, targets: Targets) -> Capacities:
 
 def compile_scene_scoring(scene: Scene, prebuilt: Rigs, *,
                           background: Sequence[float] = (0.0, 0.0, 0.0),
-                          with_lpips: bool = False) -> Capacities:
+                          with_lpips: bool = False,
+                          stop: Callable[[], bool] | None = None) -> Capacities:
     """Compile ahead of time the programs `score_families` runs for `scene` on the scoring
-    rigs of `prebuilt`. Thread-safe: the command line runs it while the teacher renders.
+    rigs of `prebuilt`. Thread-safe: the command line runs it while the teacher renders
+    (`stop()`, asked before each image size, ends it early when True).
 
     Returns:
       the capacities they were compiled for (those `scoring_capacities` computes)."""
     cams = prebuilt.scoring_cameras()
     capacities = size_capacities(scene, cams)
-    compile_scoring(scene, cams, capacities, background=background, with_lpips=with_lpips)
+    compile_scoring(scene, cams, capacities, background=background, with_lpips=with_lpips,
+                    stop=stop)
     return capacities
 
 

@@ -123,6 +123,34 @@ def test_interrupt_leaves_no_output(tmp_path, sub_ply, monkeypatch, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_interrupt_while_the_teacher_renders_stops_the_compile_thread(tmp_path, sub_ply,
+                                                                      monkeypatch, capsys):
+    import time
+
+    from ghap_jax import targets as targets_mod
+
+    seen = {}
+
+    def compiling(*args, stop, **kwargs):  # stands in for the scoring compiles
+        deadline = time.monotonic() + 30.0
+        while not stop() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        seen["stopped"] = stop()
+        return {}
+
+    def interrupted(*args, **kwargs):
+        time.sleep(0.05)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(targets_mod, "compile_scene_scoring", compiling)
+    monkeypatch.setattr(targets_mod, "teacher_targets", interrupted)
+    out = tmp_path / "o.ply"
+    t0 = time.monotonic()
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--steps", 2, *SMALL) == 130
+    assert seen == {"stopped": True} and time.monotonic() - t0 < 25.0
+    assert "interrupted" in capsys.readouterr().err and not out.exists()
+
+
 def test_existing_output_needs_force(tmp_path, sub_ply, capsys):
     out = tmp_path / "o.ply"
     out.write_bytes(b"old")

@@ -115,6 +115,7 @@ def targets(args: argparse.Namespace, teacher, student=None):
     of `teacher` (data-free rigs, or --cameras). Given `student` (the scene to refine), its
     scoring programs compile on another thread while the teacher renders; the capacities
     they were compiled for are kept in `args.scoring_capacities` for `refine_stage`."""
+    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     from ghap_jax.cameras import load_cameras
@@ -132,14 +133,19 @@ def targets(args: argparse.Namespace, teacher, student=None):
     cameras = load_cameras(args.cameras) if getattr(args, "cameras", None) else None
     config = target_config(args, args.views)
     prebuilt = target_rigs(teacher, config, cameras=cameras)
+    failed = threading.Event()  # an interrupted or failed render: compile no further
     with progress_bar("view", "teacher views") as progress, ThreadPoolExecutor(1) as pool:
         # the compiler runs on one core while the teacher's renders use the rest; a failure
         # there resurfaces (and is reported) when scoring compiles the same program
         ahead = None if student is None else pool.submit(
             compile_scene_scoring, student, prebuilt, background=args.background,
-            with_lpips=lpips_available())
-        got = teacher_targets(teacher, config, background=args.background,
-                              progress=progress, prebuilt=prebuilt)
+            with_lpips=lpips_available(), stop=failed.is_set)
+        try:
+            got = teacher_targets(teacher, config, background=args.background,
+                                  progress=progress, prebuilt=prebuilt)
+        except BaseException:
+            failed.set()  # the pool's exit then waits for one program, not all of them
+            raise
     if ahead is not None and ahead.exception() is None:
         args.scoring_capacities = ahead.result()
     return got
