@@ -66,6 +66,23 @@ def _variant(name: str) -> str:
     return name
 
 
+def cache_path(args, scene_name: str, suffix: str) -> Path:
+    """`<cache>/<scene>_r<ratio>_res<resolution>_<suffix>.pkl`: one file this script keeps
+    (`crossrig_orbits.py` and `fig_compact.py` read them back with `load_cached`)."""
+    return Path(args.cache) / f"{scene_name}_r{args.ratio}_res{args.resolution}_{suffix}.pkl"
+
+
+def refined_suffix(variant: str, steps: int) -> str:
+    """The cache suffix of a variant's refined scene."""
+    return f"{variant}_s{steps}_refined"
+
+
+def load_cached(args, scene_name: str, suffix: str):
+    """What `cache_path(args, scene_name, suffix)` holds."""
+    with cache_path(args, scene_name, suffix).open("rb") as f:
+        return pickle.load(f)
+
+
 def _cached(path: Path, make):
     if path.is_file():
         with path.open("rb") as f:
@@ -91,9 +108,7 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
     from ghap_jax.driver import reduce
     from ghap_jax.refine import evaluate_groups, teacher_rig_views, teacher_views
 
-    cache = Path(args.cache)
-    cache.mkdir(parents=True, exist_ok=True)
-    tag = f"{scene_name}_r{args.ratio}_res{args.resolution}"
+    Path(args.cache).mkdir(parents=True, exist_ok=True)
     full = None
 
     def full_scene():
@@ -102,7 +117,7 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
             full = read_scene(SCENES[scene_name])
         return full
 
-    reduced = _cached(cache / f"{tag}_reduced.pkl",
+    reduced = _cached(cache_path(args, scene_name, "reduced"),
                       lambda: reduce(full_scene(), ratio=args.ratio)[0])
     res = args.resolution
 
@@ -123,12 +138,13 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
     # cached under the resolved rig ("sampled" is "sampled-l2" while 2 is the default)
     rig = kind if kind == "orbit" else f"sampled-l{_levels(kind)}"
     t0 = time.perf_counter()
-    views = _cached(cache / f"{tag}_{rig}_v{args.views}.pkl", train_rigs)
-    cross = _cached(cache / f"{tag}_cross{args.per_cell}.pkl", lambda: {
+    views = _cached(cache_path(args, scene_name, f"{rig}_v{args.views}"), train_rigs)
+    cross = _cached(cache_path(args, scene_name, f"cross{args.per_cell}"), lambda: {
         k: teacher_rig_views(full_scene(), v)
         for k, v in rigs.cross_family_rig(full_scene(), args.per_cell, res, seed=1000).items()})
     cells = {"same-family": views["same"], **cross}
-    before = _cached(cache / f"{tag}_{rig}_v{args.views}_cross{args.per_cell}_before.pkl",
+    before = _cached(cache_path(args, scene_name, f"{rig}_v{args.views}_cross{args.per_cell}"
+                                                  "_before"),
                      lambda: {k: evaluate_groups(reduced, g).psnr for k, g in cells.items()})
     return {"reduced": reduced, "views": views, "cells": cells, "before": before,
             "teacher_s": time.perf_counter() - t0}
@@ -145,8 +161,7 @@ def run(scene_name: str, variant: str, args) -> dict:
                                  validation=data["views"].get("validation") if use_val
                                  else None)
     t_refine = time.perf_counter() - t0
-    with (Path(args.cache) / f"{scene_name}_r{args.ratio}_res{args.resolution}_{variant}"
-          f"_s{args.steps}_refined.pkl").open("wb") as f:
+    with cache_path(args, scene_name, refined_suffix(variant, args.steps)).open("wb") as f:
         pickle.dump(refined, f)  # for benchmarks/fig_compact.py
     row = {"scene": scene_name, "variant": variant, "ratio": args.ratio, "steps": args.steps,
            "views": args.views, "resolution": args.resolution,

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import pickle
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from bench_crossrig import load_cached, refined_suffix  # noqa: E402  (its cache)
 from bench_quality import SCENES  # noqa: E402  (the same scene files)
 
 ORBITS = ((160, 24), (384, 12))  # (side px, views); each orbit's seed is its side
@@ -38,15 +38,10 @@ def main() -> None:
     from ghap_jax.io import read_scene
     from ghap_jax.refine import evaluate_groups, teacher_views
 
-    tag = Path(args.cache) / f"{args.scene}_r{args.ratio}_res{args.resolution}"
-
-    def load(suffix: str):
-        with Path(f"{tag}_{suffix}.pkl").open("rb") as f:
-            return pickle.load(f)
-
     full = read_scene(SCENES[args.scene])
-    scenes = {"reduce": load("reduced"),
-              **{v: load(f"{v}_s{args.steps}_refined") for v in args.variants}}
+    scenes = {"reduce": load_cached(args, args.scene, "reduced"),
+              **{v: load_cached(args, args.scene, refined_suffix(v, args.steps))
+                 for v in args.variants}}
     for side, n in ORBITS:
         views = teacher_views(full, orbit_cameras(full, n, side, side, seed=side).cameras)
         row = {"scene": args.scene, "orbit": f"{side}x{side}", "views": n}

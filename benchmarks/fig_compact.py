@@ -12,11 +12,15 @@ scene's render.
 from __future__ import annotations
 
 import argparse
-import pickle
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_crossrig import load_cached, refined_suffix  # noqa: E402  (its cache)
 
 FIGURES = Path(__file__).resolve().parent / "figures"
 
@@ -41,15 +45,9 @@ def main() -> None:
     p.add_argument("--view", type=int, default=0, help="camera index within each cell")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "bench_crossrig"))
     args = p.parse_args()
-    tag = Path(args.cache) / f"{args.scene}_r{args.ratio}_res{args.resolution}"
-
-    def load(suffix: str):
-        with Path(f"{tag}_{suffix}.pkl").open("rb") as f:
-            return pickle.load(f)
-
-    reduced = load("reduced")
-    refined = load(f"{args.variant}_s{args.steps}_refined")
-    cross = load(f"cross{args.per_cell}")
+    reduced = load_cached(args, args.scene, "reduced")
+    refined = load_cached(args, args.scene, refined_suffix(args.variant, args.steps))
+    cross = load_cached(args, args.scene, f"cross{args.per_cell}")
     fig, axes = plt.subplots(2, 3, figsize=(12, 6.6), squeeze=False)
     for row, cell in enumerate(args.cells):
         views = cross[cell][0]

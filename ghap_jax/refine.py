@@ -31,8 +31,8 @@ from ghap_jax.cameras import (
     Camera,
     CameraFormatError,
     CameraSet,
-    load_cameras,
     crop,
+    load_cameras,
     orbit_cameras,
     resize,
 )
