@@ -38,7 +38,8 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
     sampled rig with K image sizes, `RigConfig.levels`); each MOD adds its changes: "geom"
     trains geometry, "lr4" / "lr10" raise the appearance learning rates, "anchor" adds the
     anchor penalty, "val" stops early on the validation rig (scored every 50 steps), "crop"
-    trains views larger than `resolution` on windows of that side (`RefineConfig.crop`)."""
+    trains views larger than `resolution` on windows of that side (`RefineConfig.crop`), "b2"
+    averages two views' gradients per step (`RefineConfig.batch`)."""
     from ghap_jax.refine import RefineConfig
 
     base = RefineConfig()
@@ -47,7 +48,7 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
     modifiers = {"geom": {"train_geometry": True}, "lr4": fast,
                  "lr10": {k: 2.5 * v for k, v in fast.items()},
                  "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50},
-                 "crop": {"crop": resolution}}
+                 "crop": {"crop": resolution}, "b2": {"batch": 2}}
     kind, *mods = name.split("+")
     if (not re.fullmatch(r"orbit|sampled(-l[1-9][0-9]*)?", kind)
             or any(m not in modifiers for m in mods)):

@@ -14,8 +14,11 @@ the teacher (`teacher_views`, data-free distillation). Nothing here prints; pass
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
+import os
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
@@ -46,6 +49,7 @@ GEOMETRY = ("means", "log_scales", "quats")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG")
 # 8192 x 8192: decoded as float32 RGBA that is 1 GiB, far above any training photo.
 MAX_IMAGE_PIXELS = 1 << 26
+MAX_RENDER_WORKERS = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +79,9 @@ class RefineConfig:
         into a 3 x 3 grid of overlapping windows (`window_views`) and each step that draws
         the view trains on one window chosen at random. Large views keep their pixel scale
         (what close-up and high-resolution viewers see) at the cost of a window.
+      batch: views per step; their gradients are averaged. Above 1 they are computed
+        concurrently, one thread each (XLA:CPU runs one view's step on about one core, so
+        on 2 cores a batch of 2 costs about what one view costs).
     """
 
     steps: int = 1000
@@ -94,8 +101,11 @@ class RefineConfig:
     keep_best: bool = True
     render: splat.RenderConfig = splat.FINETUNE_CONFIG
     crop: int = 0
+    batch: int = 1
 
     def __post_init__(self) -> None:
+        if int(self.batch) != self.batch or self.batch < 1:
+            raise ValueError(f"batch must be a positive integer, got {self.batch}")
         if int(self.crop) != self.crop or self.crop < 0:
             raise ValueError(f"crop must be 0 or a positive integer, got {self.crop}")
         if self.steps < 0:
@@ -133,7 +143,7 @@ class RefineHistory(NamedTuple):
 
     Attributes:
       loss: (steps,) training loss of each step.
-      cameras: (steps,) index of the training camera of each step.
+      cameras: (steps x batch,) index of the training view of each draw (`batch` per step).
       eval_steps: (e,) steps after which held-out views were scored (0 = before training).
       eval_psnr: (e,) mean held-out PSNR at those steps (empty without held-out views).
       seconds: wall time of the loop (compilation included).
@@ -468,8 +478,28 @@ def teacher_rig_views(teacher: Scene, rig: CameraSet, *,
                       config: splat.RenderConfig = splat.RenderConfig(),
                       capacities: Capacities | None = None) -> list[Views]:
     """`teacher_views` of a rig that may mix image sizes: one `Views` per size."""
-    return [teacher_views(teacher, g.cameras, background=background, config=config,
-                          names=g.names, capacities=capacities) for g in group_by_size(rig)]
+    return teacher_rigs_views(teacher, [rig], background=background, config=config,
+                              capacities=capacities)[0]
+
+
+def teacher_rigs_views(teacher: Scene, rigs: Sequence[CameraSet], *,
+                       background: Sequence[float] = (0.0, 0.0, 0.0),
+                       config: splat.RenderConfig = splat.RenderConfig(),
+                       capacities: Capacities | None = None,
+                       progress: Callable[[int], None] | None = None) -> list[list[Views]]:
+    """`teacher_rig_views` of several rigs, every view rendered in one pool
+    (`render_groups`; `progress(views done)` after each view)."""
+    split = [group_by_size(rig) for rig in rigs]
+    rendered = iter(render_groups(teacher, [g.cameras for gs in split for g in gs],
+                                  background=background, config=config,
+                                  capacities=capacities, progress=progress))
+    views = []
+    for gs in split:
+        views.append([])
+        for g in gs:
+            images, alphas = next(rendered)
+            views[-1].append(Views(images, tuple(g.cameras), alphas, tuple(g.names)))
+    return views
 
 
 Capacities = dict  # (width, height) -> splat.Capacity: one compiled renderer per image size
@@ -496,10 +526,21 @@ def group_capacities(scene: Scene, groups: "ViewGroups",
     return size_capacities(scene, [c for g in _as_groups(groups) for c in g.cameras], config)
 
 
+def render_workers() -> int:
+    """Renders run at once by `render_all`: the usable cores, at most `MAX_RENDER_WORKERS`.
+
+    XLA:CPU runs one render on about one core (2-core VM: 48 teacher views of the biker
+    take 15.0 s one after the other and 7.3 s two at a time), so independent views are
+    rendered concurrently."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(MAX_RENDER_WORKERS, cores or 1))
+
+
 def render_all(scene: Scene, cameras: Sequence[Camera], *,
                background: Sequence[float] = (0.0, 0.0, 0.0),
                config: splat.RenderConfig = splat.RenderConfig(),
-               capacities: Capacities | None = None) -> tuple[np.ndarray, np.ndarray]:
+               capacities: Capacities | None = None,
+               workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(m, H, W, 3) images and (m, H, W) alphas of `scene` from same-size cameras.
 
     Args:
@@ -507,21 +548,75 @@ def render_all(scene: Scene, cameras: Sequence[Camera], *,
       capacities: buffer sizes per image size to start from (`size_capacities`); a size
         missing from it is estimated and added, and a size that overflowed is replaced by
         the grown capacity, so later calls with the same dict reuse the same programs.
+      workers: views rendered at once (default `render_workers()`); the images do not
+        depend on it.
     """
-    cameras = list(cameras)
-    size = (cameras[0].width, cameras[0].height)
-    capacity = capacities.get(size) if capacities is not None else None
-    if capacity is None:
-        capacity = splat.estimate_capacity(scene, cameras, config)
-    images, alphas = [], []
-    for cam in cameras:
-        out, capacity = splat.render_with_capacity(scene, cam, background=background,
-                                                   config=config, capacity=capacity)
-        images.append(np.asarray(out.image, np.float32))
-        alphas.append(np.asarray(out.alpha, np.float32))
-    if capacities is not None:
-        capacities[size] = capacity
-    return np.stack(images), np.stack(alphas)
+    return render_groups(scene, [cameras], background=background, config=config,
+                         capacities=capacities, workers=workers)[0]
+
+
+def render_groups(scene: Scene, groups: Sequence[Sequence[Camera]], *,
+                  background: Sequence[float] = (0.0, 0.0, 0.0),
+                  config: splat.RenderConfig = splat.RenderConfig(),
+                  capacities: Capacities | None = None,
+                  workers: int | None = None,
+                  progress: Callable[[int], None] | None = None
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`render_all` of several groups of same-size cameras, every view in one pool.
+
+    The first view of each image size renders alone (its program compiles once), then all
+    the others `workers` at a time. `progress(views done)` is called after each view (from
+    the rendering threads, one call at a time).
+
+    Returns:
+      one (images, alphas) per group, in order.
+    """
+    groups = [list(g) for g in groups]
+    current = {} if capacities is None else capacities
+    for g in groups:
+        size = (g[0].width, g[0].height)
+        if current.get(size) is None:
+            current[size] = splat.estimate_capacity(
+                scene, [c for h in groups for c in h if (c.width, c.height) == size], config)
+    lock, done = threading.Lock(), [0]
+
+    def one(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        size = (cam.width, cam.height)
+        with lock:
+            start = current[size]
+        out, used = splat.render_with_capacity(scene, cam, background=background,
+                                               config=config, capacity=start)
+        image, alpha = np.asarray(out.image, np.float32), np.asarray(out.alpha, np.float32)
+        with lock:  # a grown capacity serves the views that start after it
+            if used.intersections * used.chunks > current[size].intersections * \
+                    current[size].chunks:
+                current[size] = used
+            done[0] += 1
+            if progress is not None:
+                progress(done[0])
+        return image, alpha
+
+    jobs = [(gi, vi, cam) for gi, g in enumerate(groups) for vi, cam in enumerate(g)]
+    firsts: dict[tuple[int, int], int] = {}
+    for j, (_, _, cam) in enumerate(jobs):
+        firsts.setdefault((cam.width, cam.height), j)
+    out: dict[int, tuple[np.ndarray, np.ndarray]] = {j: one(jobs[j][2])
+                                                     for j in firsts.values()}
+    rest = [j for j in range(len(jobs)) if j not in out]
+    n_workers = min(workers or render_workers(), len(rest))
+    if n_workers > 1:
+        pool = concurrent.futures.ThreadPoolExecutor(n_workers)
+        try:
+            out.update(zip(rest, pool.map(lambda j: one(jobs[j][2]), rest)))
+        finally:  # on Ctrl-C or an error, views not started yet are dropped at once
+            pool.shutdown(wait=True, cancel_futures=True)
+    else:
+        out.update((j, one(jobs[j][2])) for j in rest)
+    results = []
+    for gi in range(len(groups)):
+        rows = [out[j] for j, (g, _, _) in enumerate(jobs) if g == gi]
+        results.append((np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])))
+    return results
 
 
 def compile_scoring(scene: Scene, cameras: Sequence[Camera], capacities: Capacities, *,
@@ -614,8 +709,10 @@ def evaluate_groups(scene: Scene, groups: "ViewGroups", *,
         raise ValueError("no views to score")
     if capacities is None:
         capacities = group_capacities(scene, groups)
-    scores = [(evaluate(scene, g, background=background, with_lpips=with_lpips,
-                        capacities=capacities), len(g)) for g in groups]
+    rendered = render_groups(scene, [g.cameras for g in groups], background=background,
+                             capacities=capacities)
+    scores = [(score_images(images, g, with_lpips=with_lpips), len(g))
+              for (images, _), g in zip(rendered, groups)]
     return average_scores(scores, with_lpips)
 
 
@@ -695,13 +792,12 @@ def anchor_penalty(params: dict, start: dict) -> jax.Array:
 _TRACES = [0]
 
 
-def train_step(params: dict, opt_state, view, target: Array, background: Array, spec: _Spec,
-               start: dict | None = None):
-    """One Adam step on one view: (params, opt_state, loss, needed). Pure; jit with spec static.
+def view_gradients(params: dict, view, target: Array, background: Array, spec: _Spec,
+                   start: dict | None = None):
+    """(loss, gradients, needed) of one view's loss. Pure; jit with spec static.
 
     Args:
       params: name -> array of the trained parameters (see `APPEARANCE`, `GEOMETRY`).
-      opt_state: the optax state for `params`.
       view: a `splat.Prepared` (frozen geometry) or a `Camera` (geometry trained).
       target: (H, W, 3) target image.
       background: (3,) RGB.
@@ -719,11 +815,34 @@ def train_step(params: dict, opt_state, view, target: Array, background: Array, 
         return loss, needed
 
     (loss, needed), grads = jax.value_and_grad(objective, has_aux=True)(params)
-    updates, opt_state = _optimizer(spec.lrs).update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, loss, needed
+    return loss, grads, needed
+
+
+def apply_gradients(params: dict, opt_state, grads: dict, lrs: tuple[tuple[str, float], ...]):
+    """One Adam update: (params, opt_state). Pure; jit with lrs static."""
+    updates, opt_state = _optimizer(lrs).update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def train_step(params: dict, opt_state, view, target: Array, background: Array, spec: _Spec,
+               start: dict | None = None):
+    """One Adam step on one view: (params, opt_state, loss, needed). Pure; jit with spec
+    static (`view_gradients`, then `apply_gradients`, in one program)."""
+    loss, grads, needed = view_gradients(params, view, target, background, spec, start)
+    params, opt_state = apply_gradients(params, opt_state, grads, spec.lrs)
+    return params, opt_state, loss, needed
+
+
+def mean_gradients(params: dict, opt_state, grads: Sequence[dict],
+                   lrs: tuple[tuple[str, float], ...]):
+    """`apply_gradients` of the mean of several views' gradients."""
+    mean = jax.tree_util.tree_map(lambda *g: sum(g) / len(g), *grads)
+    return apply_gradients(params, opt_state, mean, lrs)
 
 
 _train_step = jax.jit(train_step, static_argnames=("spec",))
+_view_gradients = jax.jit(view_gradients, static_argnames=("spec",))
+_mean_gradients = jax.jit(mean_gradients, static_argnames=("lrs",))
 
 
 def camera_extent(cameras: Sequence[Camera]) -> float:
@@ -783,6 +902,22 @@ def refine(scene: Scene, targets: Array, cameras: Sequence[Camera],
         raise ValueError(f"{targets.shape[0]} targets for {len(cameras)} cameras")
     return refine_views(scene, Views(targets, cameras), config, heldout=heldout,
                         validation=validation, key=key, progress=progress)
+
+
+def same_size_batches(entries: Sequence[int], group_of: Sequence[int], batch: int,
+                      span: int = 4) -> list[int]:
+    """`entries` reordered so that a step's `batch` views tend to share an image size.
+
+    Within each run of `span` x `batch` draws the entries are sorted (stably) by their
+    group, so a batch's concurrent views finish together instead of a small view waiting
+    for a large one. Every entry is kept; with batch 1 nothing moves."""
+    if batch == 1:
+        return list(entries)
+    block = span * batch
+    out: list[int] = []
+    for i in range(0, len(entries), block):
+        out += sorted(entries[i:i + block], key=lambda e: group_of[e])
+    return out
 
 
 def _training_entries(groups: list[Views], side: int) -> tuple[list[Views], list[np.ndarray]]:
@@ -872,11 +1007,12 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
     params = {k: jnp.asarray(getattr(scene, k), jnp.float32) for k in names}
     start = {k: params[k] for k in ("sh_dc", "opacity_logits")}
     opt_state = _optimizer(lr_spec).init(params)
-    order = camera_order(key, len(choices), config.steps)
+    draws = config.steps * config.batch
+    order = camera_order(key, len(choices), draws)
     # the window of a cropped view each step trains on (any of them, uniformly)
-    picks = np.asarray(jax.random.randint(jax.random.fold_in(key, 1), (config.steps,), 0,
-                                          2 ** 30))
+    picks = np.asarray(jax.random.randint(jax.random.fold_in(key, 1), (draws,), 0, 2 ** 30))
     entries = [int(choices[c][p % len(choices[c])]) for c, p in zip(order, picks)]
+    entries = same_size_batches(entries, group_of, config.batch)
     target_dev = [jnp.asarray(t) for g in groups for t in g.images]
 
     def current(p: dict) -> Scene:
@@ -909,11 +1045,15 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
     last_psnr = score(0)
     losses = np.zeros(config.steps, np.float32)
     traces0 = _TRACES[0]
-    t1 = time.perf_counter()
-    for step, cam in enumerate(entries, start=1):
+
+    def gradients(cam: int):
         gi = group_of[cam]
-        new_params, new_state, loss, needed = _train_step(
-            params, opt_state, views[cam], target_dev[cam], background, specs[gi], start)
+        loss, grads, needed = _view_gradients(params, views[cam], target_dev[cam],
+                                              background, specs[gi], start)
+        return float(loss), grads, needed  # float(): waits here, on this view's thread
+
+    def grow(cam: int, needed) -> None:
+        gi = group_of[cam]
         cap = specs[gi].capacity
         if cap is not None and not splat.fits(needed, cap):
             # geometry moved so far that this camera overflowed (that step missed a few
@@ -921,12 +1061,45 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
             specs[gi] = dataclasses.replace(specs[gi], capacity=splat.capacity_for(
                 np.maximum(np.asarray(needed), [cap.intersections, cap.chunks]),
                 config.render))
-        params, opt_state = new_params, new_state
-        losses[step - 1] = float(loss)
-        if config.eval_every and step % config.eval_every == 0 and step != config.steps:
-            last_psnr = score(step)
-        if progress is not None:
-            progress(step, config.steps, float(loss), last_psnr)
+
+    pool = concurrent.futures.ThreadPoolExecutor(config.batch) if config.batch > 1 else None
+    warm: set[int] = set()  # groups whose gradient program has run
+
+    def batch_gradients(cams: list[int]) -> list:
+        """`gradients` of a step's views on the pool; the first view of each size runs
+        alone, so its program compiles once."""
+        got = {}
+        for i, cam in enumerate(cams):
+            if group_of[cam] not in warm:
+                warm.add(group_of[cam])
+                got[i] = gradients(cam)
+        rest = [i for i in range(len(cams)) if i not in got]
+        got.update(zip(rest, pool.map(lambda i: gradients(cams[i]), rest)))
+        return [got[i] for i in range(len(cams))]
+    t1 = time.perf_counter()
+    try:
+        for step in range(1, config.steps + 1):
+            cams = entries[(step - 1) * config.batch:step * config.batch]
+            if pool is None:
+                params, opt_state, loss, needed = _train_step(
+                    params, opt_state, views[cams[0]], target_dev[cams[0]], background,
+                    specs[group_of[cams[0]]], start)
+                grow(cams[0], needed)
+                losses[step - 1] = float(loss)
+            else:
+                got = batch_gradients(cams)
+                for cam, (_, _, needed) in zip(cams, got):
+                    grow(cam, needed)
+                params, opt_state = _mean_gradients(params, opt_state, [g[1] for g in got],
+                                                    lr_spec)
+                losses[step - 1] = np.mean([g[0] for g in got])
+            if config.eval_every and step % config.eval_every == 0 and step != config.steps:
+                last_psnr = score(step)
+            if progress is not None:
+                progress(step, config.steps, float(losses[step - 1]), last_psnr)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     if config.steps:
         last_psnr = score(config.steps)
     seconds = time.perf_counter() - t1

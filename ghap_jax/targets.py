@@ -16,7 +16,7 @@ from ghap_jax import rigs
 from ghap_jax.cameras import Camera, CameraSet
 from ghap_jax.refine import (Capacities, Scores, Views, average_scores, compile_scoring,
                              evaluate_groups, group_capacities, size_capacities,
-                             teacher_rig_views)
+                             teacher_rigs_views)
 from ghap_jax.scene import Scene
 
 VALIDATION_FOVS = (22.0, 85.0)   # wider than training's: early stopping favours other framings
@@ -122,30 +122,26 @@ def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
       background: (3,) RGB.
       scoring_only: render only the held-out and cross-family rigs (`eval`); `train` and
         `validation` are then empty.
-      progress: called as progress(views rendered, views to render) after each rig.
+      progress: called as progress(views rendered, views to render) after each view.
       prebuilt: `target_rigs(teacher, config, cameras=cameras)` when the caller has built it
         already (`cameras` is then not used).
     """
-    done = [0, 0]
-    shared: Capacities = {}  # shared by every rig: one renderer per image size
-
-    def render(rig: CameraSet) -> list[Views]:
-        views = teacher_rig_views(teacher, rig, background=background, capacities=shared)
-        done[0] += len(rig)
-        if progress is not None:
-            progress(done[0], done[1])
-        return views
-
-    skip = lambda rig: [] if scoring_only or not len(rig) else render(rig)  # noqa: E731
     train, same, val, cross = prebuilt or target_rigs(teacher, config, cameras=cameras)
     rendered = [same, *cross.values()] + ([] if scoring_only else [train, val])
-    shared.update(size_capacities(teacher, [c for rig in rendered for c in rig.cameras]))
-    done[1] = sum(len(rig) for rig in rendered)
+    shared: Capacities = size_capacities(  # one renderer per image size for every rig
+        teacher, [c for rig in rendered for c in rig.cameras])
+    total = sum(len(rig) for rig in rendered)
     if progress is not None:
-        progress(0, done[1])
-    return Targets(train=skip(train), same_family=render(same) if len(same) else [],
-                   validation=skip(val),
-                   cross_family={k: render(v) for k, v in cross.items()})
+        progress(0, total)
+    report = None if progress is None else (lambda done: progress(done, total))
+    views = iter(teacher_rigs_views(teacher, [rig for rig in rendered if len(rig)],
+                                    background=background, capacities=shared,
+                                    progress=report))
+    take = lambda rig: next(views) if len(rig) else []  # noqa: E731
+    same_v = take(same)
+    cross_v = {k: take(v) for k, v in cross.items()}
+    train_v, val_v = ([], []) if scoring_only else (take(train), take(val))
+    return Targets(train=train_v, same_family=same_v, validation=val_v, cross_family=cross_v)
 
 
 def scoring_capacities(scene: Scene, targets: Targets) -> Capacities:

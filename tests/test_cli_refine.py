@@ -51,6 +51,7 @@ def test_compact_json(tmp_path, capsys):
     for key in ("reduce_seconds", "refine_seconds", "targets_seconds", "before", "after"):
         assert key in report
     assert {"psnr", "psnr_masked", "ssim", "lpips"} <= set(report["after"])
+    assert report["batch"] == 2 and report["steps"] == 12  # compact's default batch
     assert read_scene(out).count == 2000
 
 
@@ -183,6 +184,18 @@ def test_refine_crops_teacher_views_to_the_reference_side(tmp_path, sub_ply, cap
                *SMALL, *flag, "--json") == 0
     report = json.loads(capsys.readouterr().out)
     assert report["crop"] == crop and report["resolution"] == [48, 48]
+
+
+@pytest.mark.parametrize("flag, batch", [([], 1), (["--batch", "3"], 3)])
+def test_refine_batch_flag(tmp_path, sub_ply, capsys, flag, batch):
+    out = tmp_path / "r.ply"
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--views", 3, "--steps", 2,
+               *SMALL, *flag, "--json") == 0
+    assert json.loads(capsys.readouterr().out)["batch"] == batch
+    assert run("refine", sub_ply, out, "--teacher", DONUT, "--steps", 1, *SMALL, "--force",
+               "--batch", "0") == 2
+    err = capsys.readouterr().err.strip()
+    assert "batch" in err and len(err.splitlines()) == 1
 
 
 def test_refine_refuses_a_negative_crop(tmp_path, sub_ply, capsys):

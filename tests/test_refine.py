@@ -248,3 +248,58 @@ def test_config_validation():
         R.refine(Scene(*(np.zeros((1, 3)),) * 2, np.zeros((1, 4)), np.zeros(1),
                        np.zeros((1, 3)), np.zeros((1, 0, 3))),
                  np.zeros((2, 4, 4, 3)), [], R.RefineConfig(steps=1))
+
+
+def test_parallel_renders_equal_one_at_a_time_in_order(donut_setup):
+    small, train, _ = donut_setup
+    cams = list(train.cameras[:5])
+    halves = [R.downscale_views(R.Views(train.images[5:8], train.cameras[5:8]), 2).cameras,
+              cams]
+    seen = []
+    caps: dict = {}
+    got = R.render_groups(small, halves, capacities=caps, workers=3, progress=seen.append)
+    for (images, alphas), group in zip(got, halves):
+        assert images.shape == (len(group), group[0].height, group[0].width, 3)
+        for i, cam in enumerate(group):  # each view, rendered alone, in its place
+            out = R.splat.render(small, cam)
+            np.testing.assert_array_equal(images[i], np.asarray(out.image, np.float32))
+            np.testing.assert_array_equal(alphas[i], np.asarray(out.alpha, np.float32))
+    assert sorted(seen) == list(range(1, 9))  # one call per view
+    assert set(caps) == {(SIZE // 2, SIZE // 2), (SIZE, SIZE)}
+    one, _ = R.render_all(small, cams, workers=1)
+    np.testing.assert_array_equal(one, got[1][0])
+
+
+def test_a_batch_step_follows_the_mean_gradient_of_its_views(donut_setup):
+    small, train, _ = donut_setup
+    config = R.RefineConfig(steps=1, eval_every=0, batch=2, lr_opacity=1e-3)
+    key = jax.random.PRNGKey(3)
+    out, hist = R.refine(small, train.images[:2], train.cameras[:2], config, key=key)
+    assert sorted(hist.cameras.tolist()) == [0, 1] and hist.loss.shape == (1,)
+
+    # independent: grad of the mean loss of both views, rendered directly; Adam's first
+    # step (eps 1e-15) moves every parameter with a non-zero gradient by -lr sign(g)
+    def mean_loss(logits):
+        scene = small.replace(opacity_logits=logits)
+        losses = [R.loss_fn(R.splat.render(scene, c).image, t, config.dssim_weight)
+                  for c, t in zip(train.cameras[:2], train.images[:2])]
+        return sum(losses) / 2
+
+    g = np.asarray(jax.grad(mean_loss)(jax.numpy.asarray(small.opacity_logits)))
+    moved = np.asarray(out.opacity_logits) - np.asarray(small.opacity_logits)
+    live = np.abs(g) > 1e-9
+    assert live.sum() > 100
+    np.testing.assert_allclose(moved[live], -1e-3 * np.sign(g[live]), rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(moved[~live & (g == 0)], 0.0, atol=1e-9)
+    with pytest.raises(ValueError, match="batch"):
+        R.RefineConfig(batch=0)
+
+
+def test_same_size_batches_by_hand():
+    group_of = [0, 0, 0, 1, 1]  # entries 0-2 small views, 3-4 large
+    entries = [3, 0, 1, 4, 2, 3, 0, 1, 1, 4]
+    got = R.same_size_batches(entries, group_of, 2, span=2)
+    # blocks of 4 draws sorted by group (stable), the last block (2 draws) too
+    assert got == [0, 1, 3, 4, 2, 0, 1, 3, 1, 4]
+    assert sorted(got) == sorted(entries)
+    assert R.same_size_batches(entries, group_of, 1) == entries

@@ -24,10 +24,12 @@ DEFAULT_VIEWS = 48        # data-free teacher views for training
 DEFAULT_HELDOUT = 12      # held-out views (never trained on)
 DEFAULT_RESOLUTION = 256  # reference image side (before --downscale); rigs use 0.5x-2x
 DEFAULT_STEPS = 1000
-COMPACT_STEPS = 450  # on --crop windows; cross-family gains above 300 whole-view steps
+COMPACT_STEPS = 300  # of COMPACT_BATCH views each, on --crop windows
+COMPACT_BATCH = 2    # views per compact step (two threads: about one view's time)
 
 
-def add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool = True) -> None:
+def add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool = True,
+                     batch: int = 1) -> None:
     """Image size, background and held-out options shared by refine, compact and eval."""
     p.add_argument("--resolution", type=positive_int, default=DEFAULT_RESOLUTION,
                    help=f"reference image side in pixels before --downscale; teacher views "
@@ -52,6 +54,9 @@ def add_view_options(p: argparse.ArgumentParser, *, training: bool, seed: bool =
                             "windows of them, one window per step (default: --resolution / "
                             "--downscale, so the 2x views cost a quarter; 0: whole views; "
                             "with --images the default is 0)")
+        p.add_argument("--batch", type=positive_int, default=batch, metavar="N",
+                       help=f"views per refinement step, their gradients averaged and "
+                            f"computed on N threads at once (default {batch})")
         if seed:
             p.add_argument("--seed", type=int, default=None, help="camera rig and order seed")
     add_json(p)
@@ -166,7 +171,8 @@ def refine_config(args: argparse.Namespace, steps: int):
     try:
         return RefineConfig(steps=steps, train_geometry=args.train_geometry,
                             eval_every=max(args.eval_every, 0), background=args.background,
-                            seed=args.seed or 0, crop=default_crop(args))
+                            seed=args.seed or 0, crop=default_crop(args),
+                            batch=args.batch)
     except ValueError as err:
         raise UsageError(str(err)) from None
 
@@ -224,7 +230,7 @@ def refine_stage(scene, targets, args, config) -> tuple:
         "train_sizes": sorted({(v.images.shape[2], v.images.shape[1])
                                for v in targets.train}),
         "background": list(args.background), "train_geometry": args.train_geometry,
-        "crop": config.crop,
+        "crop": config.crop, "batch": config.batch,
         "skipped_frames": getattr(args, "skipped_frames", 0),
         "refine_seconds": round(history.seconds + history.prepare_seconds, 3),
         "best_step": history.best_step,

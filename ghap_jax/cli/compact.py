@@ -29,7 +29,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--steps", type=int, default=_views.COMPACT_STEPS,
                         help=f"refinement steps (default {_views.COMPACT_STEPS}; 0: reduce "
                              "only)")
-    _views.add_view_options(parser, training=True, seed=False)  # --seed is a reduce option
+    _views.add_view_options(parser, training=True, seed=False,  # --seed: a reduce option
+                            batch=_views.COMPACT_BATCH)
     _views.add_cameras_option(parser)
     add_force(parser)
     parser.set_defaults(run=run)
@@ -56,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     refined, _, fields = _views.refine_stage(reduced, targets, args, refine_config)
     summary = (f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
                f"reduction ({args.method}) {t_reduce:.1f} s, targets {t_targets:.1f} s, "
-               f"refinement {fields['refine_seconds']:.1f} s ({args.steps} steps on "
-               f"{fields['train_views']} views)")
+               f"refinement {fields['refine_seconds']:.1f} s ({args.steps} steps of "
+               f"{args.batch} on {fields['train_views']} views)")
     return _views.write_refined(args, refined, out, t0, summary,
                                 input_count=info.input_count, output_count=info.output_count,
                                 method=args.method, reduce_seconds=round(t_reduce, 3),
