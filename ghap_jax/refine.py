@@ -564,9 +564,10 @@ def render_groups(scene: Scene, groups: Sequence[Sequence[Camera]], *,
                   ) -> list[tuple[np.ndarray, np.ndarray]]:
     """`render_all` of several groups of same-size cameras, every view in one pool.
 
-    The first view of each image size renders alone (its program compiles once), then all
-    the others `workers` at a time. `progress(views done)` is called after each view (from
-    the rendering threads, one call at a time).
+    One thread renders the first view of each image size in turn (compiling its program
+    once) while `workers` threads render the other views of the sizes already compiled
+    (`workers` 1: one view at a time, no threads). `progress(views done)` is called after
+    each view (from the rendering threads, one call at a time).
 
     Returns:
       one (images, alphas) per group, in order.
@@ -596,25 +597,37 @@ def render_groups(scene: Scene, groups: Sequence[Sequence[Camera]], *,
                 progress(done[0])
         return image, alpha
 
-    jobs = [(gi, vi, cam) for gi, g in enumerate(groups) for vi, cam in enumerate(g)]
+    jobs = [cam for g in groups for cam in g]
     firsts: dict[tuple[int, int], int] = {}
-    for j, (_, _, cam) in enumerate(jobs):
+    for j, cam in enumerate(jobs):
         firsts.setdefault((cam.width, cam.height), j)
-    out: dict[int, tuple[np.ndarray, np.ndarray]] = {j: one(jobs[j][2])
-                                                     for j in firsts.values()}
-    rest = [j for j in range(len(jobs)) if j not in out]
+    sizes = list(firsts)  # the others render size by size, in the order their firsts compile
+    rest = sorted((j for j in range(len(jobs)) if j not in firsts.values()),
+                  key=lambda j: sizes.index((jobs[j].width, jobs[j].height)))
     n_workers = min(workers or render_workers(), len(rest))
-    if n_workers > 1:
+    if n_workers <= 1:
+        out = {j: one(jobs[j]) for j in [*firsts.values(), *rest]}
+    else:  # one thread renders (compiles) each size's first view while the pool renders the
+        # other views of the sizes already compiled
+        compiler = concurrent.futures.ThreadPoolExecutor(1)
         pool = concurrent.futures.ThreadPoolExecutor(n_workers)
         try:
-            out.update(zip(rest, pool.map(lambda j: one(jobs[j][2]), rest)))
+            first = {size: compiler.submit(one, jobs[j]) for size, j in firsts.items()}
+
+            def after_first(j: int) -> tuple[np.ndarray, np.ndarray]:
+                first[(jobs[j].width, jobs[j].height)].result()  # re-raises its error
+                return one(jobs[j])
+
+            pending = [pool.submit(after_first, j) for j in rest]
+            out = {j: first[size].result() for size, j in firsts.items()}
+            out.update((j, f.result()) for j, f in zip(rest, pending))
         finally:  # on Ctrl-C or an error, views not started yet are dropped at once
+            compiler.shutdown(wait=True, cancel_futures=True)
             pool.shutdown(wait=True, cancel_futures=True)
-    else:
-        out.update((j, one(jobs[j][2])) for j in rest)
-    results = []
-    for gi in range(len(groups)):
-        rows = [out[j] for j, (g, _, _) in enumerate(jobs) if g == gi]
+    results, at = [], 0
+    for g in groups:
+        rows = [out[j] for j in range(at, at + len(g))]
+        at += len(g)
         results.append((np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])))
     return results
 
