@@ -66,7 +66,8 @@ def main() -> None:
 
         def table(frame, means, covs6, cfg=cfg):
             rows_ = gmr._rows(frame, cfg)
-            return jnp.argmin(gmr._costs(frame, rows_, means, covs6, cfg), axis=1)
+            no_colours = jnp.zeros((means.shape[0], 0))
+            return jnp.argmin(gmr._costs(frame, rows_, means, covs6, no_colours, cfg), axis=1)
 
         def one_round(frame, index, cfg=cfg):
             state = gmr.start_state(frame, index, cfg)

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 
 from ghap_jax import gmr
-from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, Scene, covariances,
-                            opacities, scale_rotation_from_covariances)
+from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, SH_C0, Scene,
+                            covariances, opacities, scale_rotation_from_covariances)
 
 MAX_UNION_OPACITY = 0.99
 
@@ -61,6 +61,12 @@ def overlap_ratios(means: jax.Array, covs6: jax.Array, merged_means: jax.Array,
     mahalanobis = jnp.sum(d * gmr._sym6_matvec(gmr.sym6_inverse(both), d), -1)
     return jnp.exp(1.5 * jnp.log(2.0) + 0.5 * gmr.sym6_logdet(covs6)
                    - 0.5 * gmr.sym6_logdet(both) - 0.5 * mahalanobis)
+
+
+def mean_colours(scene: Scene) -> jax.Array:
+    """(n, 3) the Gaussians' colours averaged over view directions, less the constant 0.5:
+    C0 times the degree-0 SH coefficients (the higher bands average to zero)."""
+    return SH_C0 * scene.sh_dc
 
 
 def clustering_weights(scene: Scene, weight: str, min_opacity: float = 0.0) -> jax.Array:

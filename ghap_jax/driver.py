@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import allocation as quota_rules
-from ghap_jax import partition
+from ghap_jax import partition, visibility
 from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
 from ghap_jax.io._common import check_on_invalid, fail
@@ -37,7 +37,7 @@ from ghap_jax.plan import Allocation, Plan, ReduceConfig, block_quotas, make_pla
 from ghap_jax.programs import batch_program
 from ghap_jax.scene import Scene
 from ghap_jax.sinks import MemorySink, ply_sink
-from ghap_jax.sources import CHUNK_ROWS, MemorySource, PlyMapSource
+from ghap_jax.sources import CHUNK_ROWS, MemorySource, PlyMapSource, SubsetSource
 
 Progress = Callable[[int, int], None]
 
@@ -74,6 +74,8 @@ class ReduceInfo(NamedTuple):
         the used slots, the sink), "total"; with `ReduceConfig.allocation="error"` also
         "allocate" (the probing solves).
       filled: components left empty by the loop and filled from the heaviest members.
+      pruned: Gaussians dropped as negligible before merging (`ReduceConfig.prune`);
+        seconds then also holds "prune" (the contribution pass).
     """
 
     input_count: int
@@ -88,6 +90,7 @@ class ReduceInfo(NamedTuple):
     unconverged_blocks: int
     seconds: dict
     filled: int = 0
+    pruned: int = 0
 
 
 class FileReduceInfo(NamedTuple):
@@ -212,7 +215,8 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
       sink: a `MemorySink` or `PlyAppendSink`; gets `count` rows in block order.
       ratio, count: exactly one: the fraction in (0, 1), or the exact number, to keep.
       config: settings.
-      progress: optional callback(blocks_done, blocks_total) after each batch.
+      progress: optional callback(done, total) after each view of the pruning pass and
+        each batch of blocks: total is the pass's views plus the blocks.
       blocks: a precomputed KD partition of the source's means (`kd_partition`), e.g.
         shared by the levels of an LOD chain; built from `config.partition` if None.
       allocation: the quotas per block (`plan.block_quotas` by default).
@@ -225,16 +229,22 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
     """
     seconds = dict(partition=0.0, solve=0.0, assemble=0.0)
     t0 = time.perf_counter()
-    n = source.count
     depth = None if blocks is None else int(np.log2(blocks.index.shape[0]))
-    plan = make_plan(n, config, ratio=ratio, count=count, allocation=allocation, depth=depth)
+    plan = make_plan(source.count, config, ratio=ratio, count=count, allocation=allocation,
+                     depth=depth)
+    pruned = 0
+    if blocks is None:
+        source, pruned, progress = prune(source, plan.count, config, progress, seconds)
+    n = source.count
+    if pruned:
+        plan = make_plan(n, config, count=plan.count, allocation=allocation)
     if blocks is None:
         blocks = kd_partition(source.means(), plan.depth, config.partition.axis)
     if hasattr(source, "release_means"):
         source.release_means()
     blocks = pad_blocks(partition.Blocks(np.asarray(blocks.index), np.asarray(blocks.mask)),
                         plan.block_size)
-    seconds["partition"] = time.perf_counter() - t0
+    seconds["partition"] = time.perf_counter() - t0 - seconds.get("prune", 0.0)
     if config.allocation == "error" and allocation is block_quotas \
             and plan.count >= plan.num_blocks:  # else every block can't keep one
         t1 = time.perf_counter()
@@ -244,7 +254,41 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
         seconds["allocate"] = time.perf_counter() - t1
     stats = _solve_into(source, sink, blocks, plan, config, progress, seconds)
     seconds["total"] = time.perf_counter() - t0
-    return reduce_info(plan, stats, config, seconds)
+    return reduce_info(plan, stats, config, seconds)._replace(input_count=n + pruned,
+                                                              pruned=pruned)
+
+
+def prune(source: Source, count: int, config: ReduceConfig, progress: Progress | None,
+          seconds: dict) -> tuple[Source, int, Progress | None]:
+    """The source without its negligible Gaussians (`ReduceConfig.prune`).
+
+    Returns:
+      (the source to reduce, Gaussians dropped, the progress callback for the blocks,
+      offset by the pass's views so one bar covers both).
+    """
+    n = source.count
+    if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
+        return source, 0, progress
+    t = time.perf_counter()
+    views = config.prune_views
+    scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
+    step = None
+    if progress is not None:
+        def step(done: int, _: int) -> None:
+            progress(done, views)
+    drop = visibility.droppable(
+        visibility.orbit_contributions(scene, views, config.prune_size, progress=step),
+        config.prune, keep_at_least=count)
+    seconds["prune"] = time.perf_counter() - t
+    if progress is not None:
+        def blocks_progress(done: int, total: int) -> None:
+            progress(views + done, views + total)
+    else:
+        blocks_progress = None
+    if drop.size == 0:
+        return source, 0, blocks_progress
+    return SubsetSource(source, np.setdiff1d(np.arange(n), drop)), int(drop.size), \
+        blocks_progress
 
 
 class _Discard:

@@ -153,7 +153,7 @@ def reduce_rows(rows: Scene, mask: jax.Array, quotas: jax.Array, keys: jax.Array
     weights = appearance.clustering_weights(rows, settings.weight, settings.min_weight)
     frames = jax.vmap(functools.partial(gmr.block_frame, m=m, config=settings.gmr))(
         rows.means.reshape(b, s, 3), covs, jnp.where(mask, weights.reshape(b, s), 0.0),
-        mask, quotas)
+        mask, quotas, colours=appearance.mean_colours(rows).reshape(b, s, -1))
     states = solve_frames(frames, keys, settings, chunk)
 
     def finish(frame, state):

@@ -64,6 +64,11 @@ class GMRConfig:
         block's root-mean-square Gaussian size, so the same scene at any scale (or the near
         and far parts of one capture) reduces the same way. Objectives are then in those
         units. Ignored by kl, which is scale free.
+      colour_weight: lambda >= 0 of a colour term added to either cost,
+        lambda |c_i - c~_j|^2, with c the view-averaged colour vector passed to
+        `block_frame` (components carry their members' weighted mean colour, the exact
+        barycentre of the term), so a cluster does not mix a light member with a dark one.
+        0 (the reference) leaves the cost geometric only.
     """
 
     cost: Cost = "frobenius"
@@ -76,6 +81,7 @@ class GMRConfig:
     stop_on_rise: bool = False
     stop_on_cycle: bool = True
     cost_form: Literal["features", "direct"] = "features"
+    colour_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.cost not in ("frobenius", "kl"):
@@ -93,6 +99,8 @@ class GMRConfig:
             raise ValueError(f"init must be random, kmeans++ or farthest, got {self.init!r}")
         if not self.frobenius_unit >= 0:
             raise ValueError(f"frobenius_unit must be >= 0, got {self.frobenius_unit}")
+        if not self.colour_weight >= 0:
+            raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
 
     @property
     def moment_matching(self) -> bool:
@@ -297,8 +305,9 @@ def random_init(key: jax.Array, valid: jax.Array, m: int) -> jax.Array:
     return jax.lax.top_k(scores, m)[1]
 
 
-def _barycentres(means, covs6, weights, assignment, m: int, moment: bool):
-    """Component weights, means and (6-vector) covariances from a hard assignment.
+def _barycentres(means, covs6, weights, assignment, m: int, moment: bool, colours=None):
+    """Component weights, means, (6-vector) covariances and, when `colours` (s, C) are
+    given, mean colours (m, C) from a hard assignment.
 
     (A product with the one-hot assignment matrix gives the same sums but measured 7x
     slower than this scatter-add under vmap on XLA:CPU.)
@@ -314,10 +323,13 @@ def _barycentres(means, covs6, weights, assignment, m: int, moment: bool):
         d = means - comp_means[assignment]
         spread = jnp.stack([d[:, i] * d[:, j] for i, j in _PAIRS], -1)
         comp_covs6 = comp_covs6 + cluster_sum(weights[:, None] * spread) * inv_mass[:, None]
-    return mass, comp_means, comp_covs6
+    if colours is None:
+        return mass, comp_means, comp_covs6
+    return mass, comp_means, comp_covs6, cluster_sum(weights[:, None] * colours) * inv_mass[:, None]
 
 
-def _reseed(comp_means, comp_covs6, empty, served, weights, means, covs6):
+def _reseed(comp_means, comp_covs6, comp_colours, empty, served, weights, means, covs6,
+            colours):
     """Move the first empty component onto the worst-served Gaussian of the block.
 
     One component per round keeps this an argmax (no sort); a second empty component
@@ -328,7 +340,8 @@ def _reseed(comp_means, comp_covs6, empty, served, weights, means, covs6):
     donor = jnp.argmax(jnp.where(weights > 0, weights * served, -1.0))
     comp_means = jnp.where(target[:, None], means[donor], comp_means)
     comp_covs6 = jnp.where(target[:, None], covs6[donor], comp_covs6)
-    return comp_means, comp_covs6, jnp.sum(target)
+    comp_colours = jnp.where(target[:, None], colours[donor], comp_colours)
+    return comp_means, comp_covs6, comp_colours, jnp.sum(target)
 
 
 class BlockFrame(NamedTuple):
@@ -339,6 +352,8 @@ class BlockFrame(NamedTuple):
       w: (s,) weights normalised to sum 1 over valid rows (0 on padding).
       origin: (3,); unit: () scale of the frame; total: () sum of the input weights.
       valid: (s,) bool. used: (m,) bool, the first `quota` component slots.
+      colours: (s, C) colour vectors times sqrt(colour_weight) (C = 0 without a colour
+        term), so the term is the squared distance between them.
     """
 
     x: jax.Array
@@ -349,6 +364,7 @@ class BlockFrame(NamedTuple):
     total: jax.Array
     valid: jax.Array
     used: jax.Array
+    colours: jax.Array
 
 
 class LoopState(NamedTuple):
@@ -358,6 +374,7 @@ class LoopState(NamedTuple):
       means: (m, 3); covs6: (m, 6); previous: () last objective (inf before the first);
       iterations: () int; reseeded: () int; history: (max_iters,); done: () bool;
       last_means: (m, 3), last_covs6: (m, 6) the components that gave `previous`.
+      colours, last_colours: (m, C) the components' colours (see `BlockFrame.colours`).
     """
 
     means: jax.Array
@@ -369,12 +386,25 @@ class LoopState(NamedTuple):
     done: jax.Array
     last_means: jax.Array
     last_covs6: jax.Array
+    colours: jax.Array
+    last_colours: jax.Array
 
 
 def block_frame(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
-                quota: jax.Array, m: int, config: GMRConfig) -> BlockFrame:
-    """Move a padded block into the solver's frame (see `reduce_block` for the shapes)."""
+                quota: jax.Array, m: int, config: GMRConfig,
+                colours: jax.Array | None = None) -> BlockFrame:
+    """Move a padded block into the solver's frame (see `reduce_block` for the shapes).
+
+    `colours` (s, C) are read only with `config.colour_weight` > 0 (required then).
+    """
     s = means.shape[0]
+    if config.colour_weight > 0:
+        if colours is None:
+            raise ValueError("colour_weight > 0 needs the Gaussians' colours")
+        chex.assert_shape(colours, (s, None))
+        colours = jnp.sqrt(jnp.asarray(config.colour_weight, means.dtype)) * colours
+    else:
+        colours = jnp.zeros((s, 0), means.dtype)
     chex.assert_shape([means, covs, weights, valid], [(s, 3), (s, 3, 3), (s,), (s,)])
     covs6 = to_sym6(covs)
     covs6 = jnp.where(valid[:, None], covs6, jnp.asarray([1.0, 1, 1, 0, 0, 0], covs6.dtype))
@@ -395,17 +425,19 @@ def block_frame(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: ja
         unit = jnp.asarray(1.0, means.dtype)
     return BlockFrame(x=(means - origin) / unit, covs6=covs6 / (unit * unit), w=w,
                       origin=origin, unit=unit, total=total, valid=valid,
-                      used=jnp.arange(m) < quota)
+                      used=jnp.arange(m) < quota, colours=colours)
 
 
 def start_state(frame: BlockFrame, init_index: jax.Array, config: GMRConfig) -> LoopState:
     """The loop's first state: components on the Gaussians `init_index` (m,)."""
     dtype = frame.x.dtype
     means, covs6 = frame.x[init_index], frame.covs6[init_index]
+    colours = frame.colours[init_index]
     return LoopState(means=means, covs6=covs6,
                      previous=jnp.asarray(jnp.inf, dtype), iterations=jnp.int32(0),
                      reseeded=jnp.int32(0), history=jnp.full(config.max_iters, jnp.nan, dtype),
-                     done=~jnp.any(frame.used), last_means=means, last_covs6=covs6)
+                     done=~jnp.any(frame.used), last_means=means, last_covs6=covs6,
+                     colours=colours, last_colours=colours)
 
 
 def seeded_init(key: jax.Array, frame: BlockFrame, m: int, cost: Cost,
@@ -432,7 +464,8 @@ def seeded_init(key: jax.Array, frame: BlockFrame, m: int, cost: Cost,
 
     def cost_to(row):
         c = cost_matrix(frame.x, frame.covs6, frame.x[row][None], frame.covs6[row][None], cost)
-        return jnp.maximum(c[:, 0], 0.0)  # KL's round-off can dip below 0
+        c = c[:, 0] + jnp.sum((frame.colours - frame.colours[row]) ** 2, -1)
+        return jnp.maximum(c, 0.0)  # KL's round-off can dip below 0
 
     def pick(j, carry):
         index, nearest, taken = carry
@@ -454,38 +487,55 @@ def initial_index(key: jax.Array, frame: BlockFrame, m: int, config: GMRConfig) 
     return seeded_init(key, frame, m, config.cost, greedy=config.init == "farthest")
 
 
-def _costs(frame: BlockFrame, rows: Features | None, comp_means, comp_covs6,
+def _with_colours(f: Features, colours: jax.Array, scale: float) -> Features:
+    """Features with the colour term appended: with x (rows, scale 1) and y (components,
+    scale -2), c_ij gains |x_i|^2 + |y_j|^2 - 2 x_i . y_j = |x_i - y_j|^2."""
+    return Features(jnp.concatenate([f.vectors, scale * colours], -1),
+                    f.offsets + jnp.sum(colours * colours, -1))
+
+
+def _colour_cost(frame: BlockFrame, comp_colours: jax.Array) -> jax.Array:
+    """(s,) |x_i - y_i|^2 for (s, C) component colours y, one per Gaussian."""
+    return jnp.sum((frame.colours - comp_colours) ** 2, -1)
+
+
+def _costs(frame: BlockFrame, rows: Features | None, comp_means, comp_covs6, comp_colours,
            config: GMRConfig) -> jax.Array:
     """(s, m) costs to the used components (unused: _BIG), in `config.cost_form`."""
     if config.cost_form == "direct":
         c = cost_matrix(frame.x, frame.covs6, comp_means, comp_covs6, config.cost)
+        c = c + jnp.sum((frame.colours[:, None] - comp_colours[None]) ** 2, -1)
     else:
-        c = cost_from_features(rows, component_features(comp_means, comp_covs6, config.cost))
+        cols = _with_colours(component_features(comp_means, comp_covs6, config.cost),
+                             comp_colours, -2.0)
+        c = cost_from_features(rows, cols)
     return jnp.where(frame.used[None, :], c, _BIG)
 
 
 def _assign_exact(frame: BlockFrame, rows: Features | None, comp_means, comp_covs6,
-                  config: GMRConfig):
+                  comp_colours, config: GMRConfig):
     """(costs, assignment, served, objective) with each served cost in the direct form.
 
     The product form subtracts large terms (float32 round-off of about 1e-7 of |f|^2 per
     pair), enough to pick either of two near-equal components but not to be summed into
     the objective that the stopping rule compares at a 1e-4 tolerance.
     """
-    costs = _costs(frame, rows, comp_means, comp_covs6, config)
+    costs = _costs(frame, rows, comp_means, comp_covs6, comp_colours, config)
     assignment = jnp.argmin(costs, axis=1)
     if config.cost_form == "direct":
         served = jnp.take_along_axis(costs, assignment[:, None], 1)[:, 0]
     else:
         served = pair_cost(frame.x, frame.covs6, comp_means[assignment],
                            comp_covs6[assignment], config.cost)
+        served = served + _colour_cost(frame, comp_colours[assignment])
     return costs, assignment, served, jnp.sum(frame.w * served)
 
 
 def _rows(frame: BlockFrame, config: GMRConfig) -> Features | None:
     if config.cost_form == "direct":
         return None
-    return gaussian_features(frame.x, frame.covs6, config.cost)
+    return _with_colours(gaussian_features(frame.x, frame.covs6, config.cost), frame.colours,
+                         1.0)
 
 
 def _within_tolerance(reference: jax.Array, objective: jax.Array,
@@ -506,15 +556,18 @@ def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
 
     def body(st: LoopState) -> LoopState:
         _, assignment, served, objective = _assign_exact(frame, rows, st.means, st.covs6,
-                                                         config)
-        mass, new_means, new_covs = _barycentres(frame.x, frame.covs6, frame.w, assignment, m,
-                                                 config.moment_matching)
+                                                         st.colours, config)
+        mass, new_means, new_covs, new_colours = _barycentres(
+            frame.x, frame.covs6, frame.w, assignment, m, config.moment_matching,
+            frame.colours)
         # An empty component keeps its place until it is re-seeded.
         new_means = jnp.where(mass[:, None] > 0, new_means, st.means)
         new_covs = jnp.where(mass[:, None] > 0, new_covs, st.covs6)
+        new_colours = jnp.where(mass[:, None] > 0, new_colours, st.colours)
         empty = frame.used & (mass <= 0)
-        new_means, new_covs, moved = _reseed(new_means, new_covs, empty, served, frame.w,
-                                             frame.x, frame.covs6)
+        new_means, new_covs, new_colours, moved = _reseed(
+            new_means, new_covs, new_colours, empty, served, frame.w, frame.x, frame.covs6,
+            frame.colours)
         started = jnp.isfinite(st.previous)
         done = started & _within_tolerance(st.previous, objective, config)
         if config.stop_on_cycle:
@@ -527,11 +580,13 @@ def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
             rose = started & (objective > st.previous)
             new_means = jnp.where(rose, st.last_means, new_means)
             new_covs = jnp.where(rose, st.last_covs6, new_covs)
+            new_colours = jnp.where(rose, st.last_colours, new_colours)
             objective = jnp.where(rose, st.previous, objective)
             moved = jnp.where(rose, 0, moved)
             done = done | rose
         return LoopState(new_means, new_covs, objective, st.iterations + 1,
-                         st.reseeded + moved, history, done, st.means, st.covs6)
+                         st.reseeded + moved, history, done, st.means, st.covs6,
+                         new_colours, st.colours)
 
     def cond(st: LoopState) -> jax.Array:
         return (st.iterations < cap) & ~st.done
@@ -544,7 +599,8 @@ def finish(frame: BlockFrame, state: LoopState, config: GMRConfig) -> BlockResul
     m = frame.used.shape[0]
     active = jnp.any(frame.used)
     final_cost, assignment, _, objective = _assign_exact(frame, _rows(frame, config),
-                                                         state.means, state.covs6, config)
+                                                         state.means, state.covs6,
+                                                         state.colours, config)
     mass = jax.ops.segment_sum(frame.w, assignment, num_segments=m)
     nearest = jnp.argmin(jnp.where(frame.valid[:, None], final_cost, jnp.inf), axis=0)
     return BlockResult(
@@ -562,7 +618,8 @@ def finish(frame: BlockFrame, state: LoopState, config: GMRConfig) -> BlockResul
 
 def reduce_block(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
                  quota: jax.Array, init_index: jax.Array,
-                 config: GMRConfig = GMRConfig()) -> BlockResult:
+                 config: GMRConfig = GMRConfig(),
+                 colours: jax.Array | None = None) -> BlockResult:
     """Reduce one padded block to `quota` components by the CTD majorisation loop.
 
     Args:
@@ -574,11 +631,13 @@ def reduce_block(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: j
       init_index: (m,) block-local indices of the starting components (see `random_init`);
         entries past `quota` are ignored. m is the static component capacity.
       config: loop settings (static).
+      colours: (s, C) colour vectors of the colour term (`config.colour_weight` > 0).
 
     Returns:
       `BlockResult`; components j >= quota are unused (zero weight).
     """
-    frame = block_frame(means, covs, weights, valid, quota, init_index.shape[0], config)
+    frame = block_frame(means, covs, weights, valid, quota, init_index.shape[0], config,
+                        colours)
     return finish(frame, iterate(frame, start_state(frame, init_index, config), config), config)
 
 

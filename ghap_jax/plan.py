@@ -70,6 +70,17 @@ class ReduceConfig:
         measured by solving every block at a few sizes, in units of the Gaussians' ink,
         so large soft Gaussians are merged less than dense small ones). A pure
         `functional.reduce` always uses "size" (its quotas fix its static shapes).
+      prune: before merging, drop the least visible Gaussians, those whose rendered
+        contributions (sum of alpha T over the pixels of `prune_views` orbit cameras of
+        `prune_size`^2 px, `ghap_jax.visibility`) add up to at most this fraction of the
+        scene's total; GHAP then reduces the rest to the same count. Hidden or faint
+        Gaussians merged into a cluster still pull its shape and opacity. 0.02 measured
+        +0.4 to +2.5 dB over no pruning on every scene of ../shared/data, cross-family
+        (benchmarks/RESULTS.md, seventh session). Never drops below the target count; 0
+        turns it off; done by the host driver only (a pure `functional.reduce` keeps its
+        static shapes and does not prune), and skipped above
+        `visibility.PRUNE_MAX_GAUSSIANS` Gaussians or with a precomputed partition.
+      prune_views, prune_size: the contribution pass's orbit rig.
       shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
         XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
@@ -87,6 +98,9 @@ class ReduceConfig:
     min_weight: float = 1e-6
     shard: bool = True
     allocation: Literal["size", "error"] = "size"
+    prune: float = 0.02
+    prune_views: int = 16
+    prune_size: int = 128
 
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
@@ -102,16 +116,21 @@ class ReduceConfig:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.first_pass_iters < 1:
             raise ValueError(f"first_pass_iters must be positive, got {self.first_pass_iters}")
+        if not 0.0 <= self.prune < 1.0:
+            raise ValueError(f"prune must be in [0, 1), got {self.prune}")
+        if self.prune_views < 1 or self.prune_size < 8:
+            raise ValueError(f"prune needs at least 1 view of at least 8 px, got "
+                             f"{self.prune_views} of {self.prune_size}")
 
     @classmethod
     def reference(cls, **changes) -> "ReduceConfig":
         """The released code's recipe: frobenius cost with its exact barycentre (mean of
         covariances), depth 10, atol 1e-5, eigenvalue floor 1e-6, nearest-donor colour and
-        opacity."""
+        opacity, no pruning."""
         base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100,
                                      init="random", stop_on_cycle=False),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
-                   colour="nearest", opacity="nearest", min_variance=1e-6)
+                   colour="nearest", opacity="nearest", min_variance=1e-6, prune=0.0)
         return dataclasses.replace(base, **changes)
 
     @property

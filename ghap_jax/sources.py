@@ -103,3 +103,25 @@ class PlyMapSource:
         scene = take(self._scene(unique), inverse.reshape(-1))
         self.mapped.release()
         return scene
+
+
+class SubsetSource:
+    """Some Gaussians of another source (`keep`, sorted indices into it), renumbered 0..k-1."""
+
+    def __init__(self, base, keep: np.ndarray):
+        self.base, self.keep = base, np.asarray(keep, np.int64)
+        self.dropped = base.dropped
+
+    @property
+    def count(self) -> int:
+        return int(self.keep.size)
+
+    def means(self) -> np.ndarray:
+        return self.base.means()[self.keep]
+
+    def release_means(self) -> None:
+        if hasattr(self.base, "release_means"):
+            self.base.release_means()
+
+    def rows(self, index: np.ndarray) -> Scene:
+        return self.base.rows(self.keep[np.asarray(index).reshape(-1)])

@@ -152,7 +152,7 @@ def test_error_allocation_beats_size_proportional_on_large_soft_gaussians():
                     -1).reshape(-1, 3) * 1.2 + [5.0, 0, 0]
     scene = _scene(np.concatenate([small, grid]), [0.05] * 32 + [0.6] * 32,
                    [0.8] * 32 + [0.3] * 32)
-    config = gj.ReduceConfig(partition=gj.PartitionConfig(block_size=32))
+    config = gj.ReduceConfig(partition=gj.PartitionConfig(block_size=32), prune=0.0)
     by_size, _ = gj.reduce(scene, count=16, config=config)
     by_error, _ = gj.reduce(scene, count=16,
                             config=dataclasses.replace(config, allocation="error"))

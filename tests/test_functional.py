@@ -17,8 +17,9 @@ from ghap_jax.partition import PartitionConfig
 from ghap_jax.scene import Scene, take
 
 # Blocks of <= 64 Gaussians in batches of 64: small programs, whose shapes (and so compiled
-# programs) the tests here and in test_driver share.
-CONFIG = gj.ReduceConfig(partition=PartitionConfig(block_size=64), batch_size=64)
+# programs) the tests here and in test_driver share. No pruning: the pure function keeps its
+# static shapes and never prunes (tests/test_visibility.py tests the driver's pruning).
+CONFIG = gj.ReduceConfig(partition=PartitionConfig(block_size=64), batch_size=64, prune=0.0)
 COUNT = 300
 
 
@@ -52,6 +53,17 @@ def test_jit_equals_host_driver_and_never_retraces(small, jitted):
         assert int(jnp.sum(stats.reseeded)) == info.reseeded
     moved = small.replace(means=small.means + np.float32(0.01))
     jitted(moved, COUNT, config=CONFIG, key=jax.random.PRNGKey(0))  # same shapes: no retrace
+
+
+def test_colour_weight_reaches_the_solver_on_both_paths(small):
+    config = dataclasses.replace(CONFIG, gmr=dataclasses.replace(CONFIG.gmr,
+                                                                 colour_weight=0.5))
+    got, _ = jax.jit(functional.reduce, static_argnames=("count", "config"))(
+        small, COUNT, config=config, key=jax.random.PRNGKey(0))
+    want, _ = gj.reduce(small, count=COUNT, config=config)
+    _assert_scenes_close(got, want)
+    plain, _ = gj.reduce(small, count=COUNT, config=CONFIG)
+    assert not np.allclose(np.asarray(plain.means), np.asarray(want.means))
 
 
 def test_under_transfer_guard(small, jitted):

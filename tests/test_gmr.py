@@ -1,5 +1,6 @@
 """Per-block CTD reduction on real blocks, against a plain NumPy restatement."""
 
+import dataclasses
 import functools
 
 import chex
@@ -357,3 +358,71 @@ def test_product_and_direct_forms_solve_a_block_alike():
     assert int(outs[0].iterations) == int(outs[1].iterations)
     np.testing.assert_array_equal(np.asarray(outs[0].assignment), np.asarray(outs[1].assignment))
     np.testing.assert_allclose(float(outs[0].objective), float(outs[1].objective), rtol=1e-5)
+
+
+def _colour_block():
+    """Two spots 0.1 apart, a black and a white Gaussian on each (tiny, isotropic)."""
+    means = np.array([[0, 0, 0], [0, 0, 0], [0.1, 0, 0], [0.1, 0, 0]], np.float32)
+    covs = np.tile(1e-4 * np.eye(3, dtype=np.float32), (4, 1, 1))
+    colours = np.array([[-0.5] * 3, [0.5] * 3, [-0.5] * 3, [0.5] * 3], np.float32)
+    return means, covs, np.ones(4, np.float32), colours
+
+
+@pytest.mark.parametrize("form", ["features", "direct"])
+def test_colour_term_splits_light_from_dark_by_hand(form):
+    means, covs, w, colours = _colour_block()
+    valid = jnp.ones(4, bool)
+    init = jnp.asarray([0, 3])  # a black one on the left, a white one on the right
+    solve = jax.jit(gmr.reduce_block, static_argnames="config")
+    base = gmr.GMRConfig(covariance_update="moment", cost_form=form)
+    plain = solve(means, covs, w, valid, 2, init, base, jnp.asarray(colours))
+    np.testing.assert_array_equal(np.asarray(plain.assignment), [0, 0, 1, 1])  # by place
+    config = dataclasses.replace(base, colour_weight=1.0)
+    out = solve(means, covs, w, valid, 2, init, config, jnp.asarray(colours))
+    np.testing.assert_array_equal(np.asarray(out.assignment), [0, 1, 0, 1])  # by colour
+    # each cluster spans both spots: mean 0.05, moment-matched xx = 1e-4 + 0.05^2
+    np.testing.assert_allclose(np.asarray(out.means)[:, 0], [0.05, 0.05], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(out.covs)[:, 0, 0], [1e-4 + 0.0025] * 2, rtol=1e-4)
+    # objective: sum_i |mu_i - mu|^2 + |Sigma_i - Sigma|_F^2 (the colour term is 0 now)
+    expected = 4 * (0.05 ** 2 + 0.0025 ** 2)
+    np.testing.assert_allclose(float(out.objective), expected, rtol=1e-4)
+
+
+def test_colour_term_costs_match_a_numpy_restatement():
+    means, covs, w = real_block(300)
+    rng = np.random.default_rng(0)
+    colours = rng.normal(0, 0.3, (len(means), 3)).astype(np.float32)
+    config = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0, colour_weight=0.5)
+    valid = jnp.ones(len(means), bool)
+    frame = gmr.block_frame(jnp.asarray(means), jnp.asarray(covs), jnp.asarray(w), valid, 5,
+                            8, config, jnp.asarray(colours))
+    comp = np.array([3, 10, 50, 90, 120, 7, 8, 9])
+    cm, cc, col = frame.x[comp] + 0.01, frame.covs6[comp] * 1.5, frame.colours[comp] + 0.05
+    x, c6, xc = (np.asarray(a, np.float64) for a in (frame.x, frame.covs6, frame.colours))
+    mult = np.array([1, 1, 1, 2, 2, 2.0])
+    ref = (((x[:, None] - np.asarray(cm)[None]) ** 2).sum(-1)
+           + (mult * (c6[:, None] - np.asarray(cc)[None]) ** 2).sum(-1)
+           + ((xc[:, None] - np.asarray(col)[None]) ** 2).sum(-1))
+    ref[:, 5:] = 1e30  # unused slots
+    np.testing.assert_allclose(xc, np.sqrt(0.5) * colours, rtol=1e-6)
+    for form in ("direct", "features"):
+        cfg = dataclasses.replace(config, cost_form=form)
+        ours = np.asarray(gmr._costs(frame, gmr._rows(frame, cfg), cm, cc, col, cfg))
+        np.testing.assert_allclose(ours[:, :5], ref[:, :5], rtol=1e-4, atol=1e-5)
+        np.testing.assert_array_equal(ours.argmin(1), ref.argmin(1))
+
+
+def test_colour_weight_zero_ignores_colours_and_is_checked():
+    means, covs, w = real_block(900)
+    valid = jnp.ones(len(means), bool)
+    init = gmr.random_init(jax.random.PRNGKey(1), valid, 15)
+    config = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0)
+    a = gmr.reduce_block(means, covs, w, valid, 15, init, config)
+    b = gmr.reduce_block(means, covs, w, valid, 15, init, config,
+                         jnp.ones((len(means), 3)))
+    np.testing.assert_array_equal(np.asarray(a.assignment), np.asarray(b.assignment))
+    with pytest.raises(ValueError, match="colours"):
+        gmr.reduce_block(means, covs, w, valid, 15, init,
+                         dataclasses.replace(config, colour_weight=1.0))
+    with pytest.raises(ValueError, match="colour_weight"):
+        gmr.GMRConfig(colour_weight=-1.0)

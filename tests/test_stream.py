@@ -45,7 +45,8 @@ def biker_subset(tmp_path_factory):
     ("donut", {"count": 3_001}, _config("kl")),
     ("biker", {"ratio": 0.2}, _config("kl")),
     ("biker", {"count": 2_500}, _config("frobenius", ReduceConfig.reference(batch_size=100))),
-    ("sh3", {"ratio": 0.1}, _config("frobenius")),  # SH degree 3 and normals (extras)
+    # SH degree 3 and normals (extras); pruning leaves 32 blocks, so batches of 16
+    ("sh3", {"ratio": 0.1}, _config("frobenius", ReduceConfig(batch_size=16))),
 ], ids=["donut-ratio-frobenius", "donut-count-kl", "biker-ratio-kl",
         "biker-count-frobenius-reference", "sh3-ratio-frobenius"])
 def test_streamed_file_equals_in_memory_file(tmp_path, biker_subset, which, amount, config):
@@ -198,8 +199,11 @@ def test_progress_reports_every_block(tmp_path):
     seen = []
     info = driver.reduce_file(DONUT, tmp_path / "o.ply", ratio=0.1, config=SMALL_BATCHES,
                               progress=lambda done, total: seen.append((done, total)))
-    total = info.reduce.num_blocks
-    assert seen[-1] == (total, total) and len(seen) == -(-total // 32)  # 48 -> 2^5
+    views, blocks = SMALL_BATCHES.prune_views, info.reduce.num_blocks
+    assert info.reduce.pruned > 0  # one bar: the pruning pass's views, then the blocks
+    assert seen[:views] == [(i, views) for i in range(1, views + 1)]
+    total = views + blocks
+    assert seen[-1] == (total, total) and len(seen) == views + -(-blocks // 32)  # 48 -> 2^5
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
 
 

@@ -103,6 +103,12 @@ OPTIONS: tuple[Option, ...] = (
     Option("--covariance", "gmr.covariance_update", "merged covariance: moment (default; "
            "covers the members), mean (the released code's), auto (the cost's exact "
            "barycentre)", choices=("auto", "mean", "moment")),
+    Option("--prune", "prune", "before merging, drop the least visible Gaussians whose "
+           "rendered contributions on 16 data-free orbit views add up to at most this "
+           "share of the total (default 0.02; 0: off)", float),
+    Option("--colour-weight", "gmr.colour_weight", "weight of a colour term in the cost, "
+           "so clusters do not mix light and dark members (default 0; 0.25-0.5 helped the "
+           "biker, cost the donut, benchmarks/RESULTS.md)", float),
     Option("--preset", "", "default, or reference: the released code's recipe (depth 10, "
            "atol 1e-5, mean covariance, nearest-donor appearance)",
            choices=("default", "reference")),

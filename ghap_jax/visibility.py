@@ -1,0 +1,58 @@
+"""Which Gaussians a reduction may drop before merging: those that contribute nothing.
+
+Many Gaussians of a trained scene are never seen: hidden inside an object, behind others,
+or too faint to leave a mark. Merged into a cluster they still pull its mean, shape and
+opacity (a hidden opaque Gaussian inside a surface makes the merged one thicker and more
+opaque), and they take a share of the kept count. `negligible_rows` ranks the Gaussians by
+their rendered contribution (LightGaussian's sum of alpha_i T_i over the pixels of a
+data-free orbit rig, `splat.contributions`) and drops the least ones that together hold a
+small fraction of the total; the rest are reduced by GHAP (`ReduceConfig.prune`).
+
+Host-level (renders, then NumPy); not traced.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from ghap_jax import splat
+from ghap_jax.cameras import orbit_cameras
+from ghap_jax.scene import Scene
+
+# Scenes above this many Gaussians are not pruned: the contribution pass renders the
+# whole scene at once, which an out-of-core (streamed) reduction must not need.
+PRUNE_MAX_GAUSSIANS = 1 << 22
+PRUNE_SEED = 7  # orbit rig of the contribution pass (the quality rigs use other seeds)
+
+
+def droppable(contributions: np.ndarray, fraction: float, keep_at_least: int) -> np.ndarray:
+    """(k,) sorted indices of the Gaussians to drop: the least contributing ones whose
+    contributions sum to at most `fraction` of the total, at most n - keep_at_least.
+
+    Args:
+      contributions: (n,) non-negative rendered contributions.
+      fraction: share of the total contribution that may be dropped, in [0, 1).
+      keep_at_least: Gaussians that must remain (e.g. the reduction's target count).
+
+    Returns:
+      int64 indices, ascending. Ties in contribution go to the lower index first.
+    """
+    c = np.asarray(contributions, np.float64).reshape(-1)
+    n = c.shape[0]
+    order = np.argsort(c, kind="stable")
+    total = c.sum()
+    if total <= 0:  # nothing is seen: no ranking to go by
+        return np.zeros(0, np.int64)
+    within = np.cumsum(c[order]) <= fraction * total
+    k = min(int(np.count_nonzero(within)), max(n - keep_at_least, 0))
+    return np.sort(order[:k]).astype(np.int64)
+
+
+def orbit_contributions(scene: Scene, views: int, size: int,
+                        progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """(n,) float64 contribution of every Gaussian over `views` orbit cameras of size^2 px
+    (`cameras.orbit_cameras`, seed `PRUNE_SEED`)."""
+    cams = orbit_cameras(scene, views, size, size, seed=PRUNE_SEED).cameras
+    return np.asarray(splat.contributions(scene, cams, progress=progress), np.float64)

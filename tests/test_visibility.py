@@ -1,0 +1,105 @@
+"""Dropping negligible Gaussians before merging (ghap_jax.visibility, ReduceConfig.prune)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import ghap_jax as gj
+from conftest import SH3, load
+from ghap_jax import driver, visibility
+from ghap_jax.scene import Scene, take
+
+
+def test_droppable_by_hand():
+    c = np.array([5.0, 0.0, 1.0, 3.0, 0.5])  # total 9.5; ascending: 1, 4, 2, 3, 0
+    # 20% of 9.5 = 1.9: cumulative 0, 0.5, 1.5 fit, 4.5 does not.
+    np.testing.assert_array_equal(visibility.droppable(c, 0.2, keep_at_least=1), [1, 2, 4])
+    # never below the count to keep: the two least
+    np.testing.assert_array_equal(visibility.droppable(c, 0.2, keep_at_least=3), [1, 4])
+    # fraction 0: only what contributes nothing at all
+    np.testing.assert_array_equal(visibility.droppable(c, 0.0, keep_at_least=1), [1])
+    # ties go to the lower index first
+    np.testing.assert_array_equal(visibility.droppable(np.ones(4), 0.5, 1), [0, 1])
+    assert visibility.droppable(np.zeros(3), 0.5, 1).size == 0  # nothing seen: keep all
+
+
+def _hidden_scene() -> tuple[Scene, int]:
+    """A big opaque ball with a tiny Gaussian inside it, and a ring of small visible ones."""
+    rng = np.random.default_rng(3)
+    k = 40
+    ring = np.stack([3 * np.cos(np.linspace(0, 2 * np.pi, k, endpoint=False)),
+                     3 * np.sin(np.linspace(0, 2 * np.pi, k, endpoint=False)),
+                     rng.normal(0, 0.2, k)], 1)
+    means = np.concatenate([[[0.0, 0, 0], [0.0, 0, 0]], ring]).astype(np.float32)
+    n = means.shape[0]
+    log_scales = np.full((n, 3), np.log(0.15), np.float32)
+    log_scales[0] = np.log(1.0)      # the ball
+    log_scales[1] = np.log(0.05)     # hidden inside it
+    logits = np.full(n, 3.0, np.float32)
+    logits[0] = 8.0                  # opaque (capped at 0.99 by the renderer)
+    scene = Scene(means=means, log_scales=log_scales,
+                  quats=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), opacity_logits=logits,
+                  sh_dc=rng.normal(0, 1, (n, 3)).astype(np.float32),
+                  sh_rest=np.zeros((n, 0, 3), np.float32))
+    return scene, 1
+
+
+def test_the_hidden_gaussian_is_the_one_dropped():
+    scene, hidden = _hidden_scene()
+    hits = visibility.orbit_contributions(scene, 8, 64)
+    assert hits[hidden] < 1e-2 * np.median(hits)  # only seen through 1% transmittance
+    np.testing.assert_array_equal(visibility.droppable(hits, 1e-4, keep_at_least=10),
+                                  [hidden])
+    config = dataclasses.replace(gj.ReduceConfig(), prune=1e-4, prune_views=8, prune_size=64)
+    reduced, info = gj.reduce(scene, count=20, config=config)
+    assert (info.pruned, info.input_count, info.output_count, reduced.count) == \
+        (1, scene.count, 20, 20)
+    assert "prune" in info.seconds
+
+
+@pytest.fixture(scope="module")
+def sh3():
+    return load(SH3)
+
+
+def test_pruned_reduction_is_ghap_of_the_kept_gaussians(sh3):
+    """With pruning, reduce = prune=0 GHAP of exactly the Gaussians the pass keeps."""
+    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64)
+    count = 900
+    hits = visibility.orbit_contributions(sh3, 4, 64)
+    drop = visibility.droppable(hits, config.prune, keep_at_least=count)
+    assert 0 < drop.size < sh3.count - count
+    seen = []
+    ours, info = gj.reduce(sh3, count=count, config=config,
+                           progress=lambda done, total: seen.append((done, total)))
+    keep = np.setdiff1d(np.arange(sh3.count), drop)
+    ref, ref_info = gj.reduce(take(sh3, keep), count=count,
+                              config=dataclasses.replace(config, prune=0.0))
+    assert info.pruned == drop.size and ref_info.pruned == 0
+    for a, b in zip(ours.__dict__.values(), ref.__dict__.values()):
+        if isinstance(a, dict):
+            continue
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # one bar: the pass's 4 views, then the blocks
+    total = 4 + info.num_blocks
+    assert seen[:4] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert seen[-1] == (total, total) and all(t == total for _, t in seen[4:])
+    assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+
+
+def test_no_pruning_when_off_or_nothing_to_reduce(sh3):
+    off = dataclasses.replace(gj.ReduceConfig(), prune=0.0)
+    _, info = gj.reduce(sh3, count=500, config=off)
+    assert info.pruned == 0 and "prune" not in info.seconds
+    # a precomputed partition (LOD levels share one) is over every Gaussian: no pruning
+    blocks = driver.kd_partition(np.asarray(sh3.means), 5, "cycle")
+    _, info = gj.reduce(sh3, count=500, blocks=blocks)
+    assert info.pruned == 0
+
+
+@pytest.mark.parametrize("bad", [dict(prune=-0.1), dict(prune=1.0), dict(prune_views=0),
+                                 dict(prune_size=4)])
+def test_prune_settings_are_checked(bad):
+    with pytest.raises(ValueError, match="prune"):
+        dataclasses.replace(gj.ReduceConfig(), **bad)
