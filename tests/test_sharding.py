@@ -25,8 +25,9 @@ scene = read_scene(sys.argv[1])
 out = {}
 for cost in ("frobenius", "kl"):
     # Nearest-donor appearance, so that colours and opacities expose the donor choices.
+    # No pruning: the block solve is what is sharded (tests/test_visibility.py prunes).
     runs = [reduce(scene, ratio=0.1, config=ReduceConfig(
-                shard=shard, batch_size=30, colour="nearest", opacity="nearest",
+                shard=shard, batch_size=30, colour="nearest", opacity="nearest", prune=0.0,
                 gmr=GMRConfig(cost=cost, covariance_update="moment")))
             for shard in (True, False)]
     (a, ia), (b, ib) = runs
