@@ -57,6 +57,20 @@ def test_reduce_weight_and_opacity_options(tmp_path, capsys):
                                atol=1e-5)
 
 
+def test_reduce_prune_option(tmp_path, capsys):
+    out = tmp_path / "o.ply"
+    assert run("reduce", SH3, out, "--ratio", 0.1, "--json") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["prune"] == 0.02 and 0 < report["pruned"] < 9_080 - 908
+    assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--prune", 0, "--force") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert (report["prune"], report["pruned"], report["output_count"]) == (0.0, 0, 908)
+    assert run("reduce", SH3, tmp_path / "bad.ply", "--ratio", 0.1, "--prune", 1.5) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "prune" in err[0]
+    assert not (tmp_path / "bad.ply").exists()
+
+
 def test_reduce_human_output(tmp_path, capsys):
     assert run("reduce", SH3, tmp_path / "o.ply", "--count", 500, "--block-size", 64) == 0
     assert "9,080 -> 500 Gaussians" in capsys.readouterr().out

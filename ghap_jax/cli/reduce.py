@@ -147,8 +147,12 @@ def method_report(info, config) -> tuple[dict, str]:
         "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
         "frobenius_unit": config.gmr.frobenius_unit,
         "colour": config.colour, "opacity": config.opacity, "weight": config.weight,
+        "prune": config.prune, "pruned": info.pruned,
+        "colour_weight": config.gmr.colour_weight,
     }
     words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
              f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
+    if info.pruned:
+        words = f"{info.pruned:,} unseen or faint Gaussians dropped first, " + words
     return fields, words
 
