@@ -272,12 +272,8 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
     t = time.perf_counter()
     views = config.prune_views
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
-    step = None
-    if progress is not None:
-        def step(done: int, _: int) -> None:
-            progress(done, views)
-    drop = visibility.droppable(
-        visibility.orbit_contributions(scene, views, config.prune_size, progress=step),
+    drop = visibility.droppable(  # the pass reports (views done, views) itself
+        visibility.orbit_contributions(scene, views, config.prune_size, progress=progress),
         config.prune, keep_at_least=count)
     seconds["prune"] = time.perf_counter() - t
     if progress is not None:
