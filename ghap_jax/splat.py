@@ -488,38 +488,20 @@ def _inclusive_sums(x: Array) -> jax.Array:
 
 
 
-def _forward_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
-    """Forward scan step of the analytic-gradient compositor (see `_composite_core`)."""
-    run_log_t, run_color, last_tile = carry
-    tiles, params = xs
-    feat = params[..., 6:6 + n_feat]
-    alpha, _, _, _, _ = _chunk_alpha(tiles, params, ntx, tile)
-    prod = _inclusive_products(1.0 - alpha)
-    chunk_log = jnp.log(jnp.maximum(prod[:, -1], 1e-30))
-    same = tiles == jnp.concatenate([last_tile[None], tiles[:-1]])
-    log_t_in = _segment_carry_scan(same, chunk_log, run_log_t)  # (B, P)
-    t_in = jnp.exp(log_t_in)[:, None, :]
-    keep = t_in * prod >= T_STOP
-    prod_before = jnp.concatenate([jnp.ones_like(prod[:, :1]), prod[:, :-1]], axis=1)
-    weight = jnp.where(keep, alpha * (t_in * prod_before), 0.0)
-    color = jnp.stack([jnp.sum(weight * feat[..., f:f + 1], axis=1) for f in range(n_feat)], -1)
-    kept = jnp.min(jnp.where(keep, prod, 1.0), axis=1)
-    log_t_kept = jnp.log(jnp.maximum(kept, 1e-30))
-    color_before = _segment_carry_scan(same, color, run_color)  # (B, P, F)
-    new_carry = (log_t_in[-1] + chunk_log[-1], color_before[-1] + color[-1], tiles[-1])
-    return new_carry, (color, log_t_kept, log_t_in, color_before)
+def _chunk_weights(run_log_t, last_tile, tiles, params, ntx: int, tile: int):
+    """Blending weights of a batch of B chunks, each a dense (C Gaussians x P pixels) block.
 
+    Within a chunk the running product of (1 - alpha) is an unrolled chain of multiplies;
+    across chunks of one tile the transmittance is carried as a log (segmented scan from
+    `run_log_t`, the log transmittance after the previous batch's last chunk, of tile
+    `last_tile`).
 
-def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
-    """Scan step of the autodiff compositor (`RenderConfig.backward="autodiff"`).
-
-    A batch of B chunks, each a dense (C Gaussians x P pixels) block. Within a chunk the
-    running product of (1 - alpha) is an unrolled chain of multiplies; across chunks of one
-    tile the transmittance is carried as a log (segmented scan).
+    Returns:
+      (weight (B, C, P) = alpha_i T_i where the pixel still composites i, else 0;
+       prod (B, C, P) inclusive products of (1 - alpha) within each chunk; keep (B, C, P);
+       log_t_in (B, P) log transmittance entering each chunk; same (B,) whether each chunk
+       continues the previous one's tile; chunk_log (B, P) log of each chunk's product).
     """
-    run_log_t, last_tile = carry
-    tiles, params = xs  # (B,), (B, C, 6 + F)
-    feat = params[..., 6:6 + n_feat]  # (B, C, F)
     alpha, _, _, _, _ = _chunk_alpha(tiles, params, ntx, tile)
     prod = _inclusive_products(1.0 - alpha)  # (B, C, P)
     chunk_log = jnp.log(jnp.maximum(prod[:, -1], 1e-30))  # (B, P)
@@ -529,11 +511,47 @@ def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
     keep = t_in * prod >= T_STOP  # the pixel stops at the first Gaussian failing this
     prod_before = jnp.concatenate([jnp.ones_like(prod[:, :1]), prod[:, :-1]], axis=1)
     weight = jnp.where(keep, alpha * (t_in * prod_before), 0.0)
+    return weight, prod, keep, log_t_in, same, chunk_log
+
+
+def _blend(weight, prod, keep, params, n_feat: int):
+    """(B, P, F) composited features and (B, P) log transmittance over the kept Gaussians."""
+    feat = params[..., 6:6 + n_feat]  # (B, C, F)
     color = jnp.stack([jnp.sum(weight * feat[..., f:f + 1], axis=1) for f in range(n_feat)], -1)
     kept = jnp.min(jnp.where(keep, prod, 1.0), axis=1)  # product over the kept Gaussians
-    log_t_kept = jnp.log(jnp.maximum(kept, 1e-30))
+    return color, jnp.log(jnp.maximum(kept, 1e-30))
+
+
+def _forward_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
+    """Forward scan step of the analytic-gradient compositor (see `_composite_core`)."""
+    run_log_t, run_color, last_tile = carry
+    tiles, params = xs
+    weight, prod, keep, log_t_in, same, chunk_log = _chunk_weights(
+        run_log_t, last_tile, tiles, params, ntx, tile)
+    color, log_t_kept = _blend(weight, prod, keep, params, n_feat)
+    color_before = _segment_carry_scan(same, color, run_color)  # (B, P, F)
+    new_carry = (log_t_in[-1] + chunk_log[-1], color_before[-1] + color[-1], tiles[-1])
+    return new_carry, (color, log_t_kept, log_t_in, color_before)
+
+
+def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
+    """Scan step of the autodiff compositor (`RenderConfig.backward="autodiff"`)."""
+    run_log_t, last_tile = carry
+    tiles, params = xs  # (B,), (B, C, 6 + F)
+    weight, prod, keep, log_t_in, _, chunk_log = _chunk_weights(
+        run_log_t, last_tile, tiles, params, ntx, tile)
+    color, log_t_kept = _blend(weight, prod, keep, params, n_feat)
     new_carry = (log_t_in[-1] + chunk_log[-1], tiles[-1])
     return new_carry, (color, log_t_kept)
+
+
+def _weight_step(carry, xs, *, ntx: int, tile: int):
+    """Scan step of `contributions_jit`: each chunk slot's weight summed over its pixels."""
+    run_log_t, last_tile = carry
+    tiles, params = xs
+    weight, _, _, log_t_in, _, chunk_log = _chunk_weights(
+        run_log_t, last_tile, tiles, params, ntx, tile)
+    return (log_t_in[-1] + chunk_log[-1], tiles[-1]), jnp.sum(weight, axis=-1)
 
 
 def _skip_unused(body, empty_out, n_tiles: int):
@@ -944,9 +962,10 @@ def contributions_jit(scene: Scene, camera: Camera, capacity: Capacity,
     For Gaussian i this is sum over the image's pixels of alpha_i T_i, where alpha_i and
     the transmittance T_i in front of it follow the renderer's rules exactly (0.99 cap,
     1/255 skip, the 1e-4 stop) and pixels where i is skipped or excluded count 0. It is
-    computed as the gradient of the composited image of a per-Gaussian scalar feature c:
-    d/dc_i sum_pixels sum_j c_j alpha_j T_j = sum_pixels alpha_i T_i (`composite` and its
-    backward pass are reused; the weights do not depend on c, so this is exact).
+    the compositor's forward pass (`_chunk_weights`, shared with `composite`) with each
+    chunk slot's weights summed over its pixels and scattered to the Gaussians; no colour
+    is blended and nothing is differentiated (faster to compile and run than taking it
+    as the gradient of a composited scalar feature).
 
     Args:
       scene: the scene (n Gaussians); no gradients flow to it.
@@ -958,18 +977,26 @@ def contributions_jit(scene: Scene, camera: Camera, capacity: Capacity,
       (weights (n,) float32, dimensionless, in pixels of full coverage; needed (2,) int32 to
       check against `capacity` as for `render_jit`).
     """
-    proj = jax.lax.stop_gradient(project(scene, camera, config))
+    proj = project(scene, camera, config)
     bins = bin_tiles(proj, camera, capacity, config)
-    geometry = jnp.concatenate([proj.uv, proj.conic, proj.opacity[:, None]], axis=1)
-    config = dataclasses.replace(config, return_depth=False)
-    n = geometry.shape[0]
-
-    def composited_total(c: jax.Array) -> jax.Array:
-        feats = jnp.concatenate([geometry, c[:, None], jnp.zeros((n, 2), geometry.dtype)], 1)
-        out = composite(feats, bins, camera, jnp.zeros(3, geometry.dtype), config)
-        return jnp.sum(out.image[..., 0])
-
-    return jax.grad(composited_total)(jnp.ones(n, geometry.dtype)), bins.needed
+    params = jnp.concatenate([proj.uv, proj.conic, proj.opacity[:, None]], axis=1)
+    K, C = bins.gids.shape
+    B = config.chunk_batch
+    if params.shape[0] == 0:  # an empty scene: one transparent dummy to gather from
+        params = jnp.zeros((1, 6), params.dtype)
+    gathered = params[jnp.maximum(bins.gids, 0)]
+    gathered = gathered.at[..., 5].multiply((bins.gids >= 0).astype(params.dtype))
+    n_pix = config.tile_size ** 2
+    ntx, nty = tile_grid(camera, config.tile_size)
+    step = _skip_unused(functools.partial(_weight_step, ntx=ntx, tile=config.tile_size),
+                        lambda carry, xs: (carry, jnp.zeros((B, C), params.dtype)), ntx * nty)
+    carry0 = (jnp.zeros(n_pix, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
+    xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 6))
+    _, per_slot = jax.lax.scan(step, carry0, xs)
+    # empty slots (gid -1) go to a dropped extra segment
+    gids = jnp.where(bins.gids >= 0, bins.gids, scene.count).reshape(-1)
+    weights = jax.ops.segment_sum(per_slot.reshape(-1), gids, scene.count + 1)
+    return jax.lax.stop_gradient(weights[:scene.count]), bins.needed
 
 
 _contributions_jit = jax.jit(contributions_jit, static_argnames=("capacity", "config"))
