@@ -20,7 +20,7 @@ import functools
 import os
 import time
 from pathlib import Path
-from typing import Callable, NamedTuple, Protocol
+from typing import Callable, NamedTuple, Protocol, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import allocation as quota_rules
 from ghap_jax import partition, visibility
+from ghap_jax.cameras import Camera
 from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
 from ghap_jax.io._common import check_on_invalid, fail
@@ -207,7 +208,8 @@ def batch_blocks(config: ReduceConfig, num_blocks: int, devices: int = 1) -> int
 def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | None = None,
         config: ReduceConfig = ReduceConfig(), progress: Progress | None = None,
         blocks: partition.Blocks | None = None,
-        allocation: Allocation = block_quotas) -> ReduceInfo:
+        allocation: Allocation = block_quotas,
+        prune_cameras: Sequence[Camera] | None = None) -> ReduceInfo:
     """Reduce the source's Gaussians into the sink (see the module docstring).
 
     Args:
@@ -220,6 +222,9 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
       blocks: a precomputed KD partition of the source's means (`kd_partition`), e.g.
         shared by the levels of an LOD chain; built from `config.partition` if None.
       allocation: the quotas per block (`plan.block_quotas` by default).
+      prune_cameras: the cameras of the pruning pass (`ReduceConfig.prune`), e.g. the
+        scene's own (required for inside-out captures), each shrunk to at most
+        `config.prune_size` px on its longer side; None: the data-free orbit rig.
 
     Returns:
       `ReduceInfo`.
@@ -234,7 +239,8 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
                      depth=depth)
     pruned = 0
     if blocks is None:
-        source, pruned, progress = prune(source, plan.count, config, progress, seconds)
+        source, pruned, progress = prune(source, plan.count, config, progress, seconds,
+                                         prune_cameras)
     n = source.count
     if pruned:
         plan = make_plan(n, config, count=plan.count, allocation=allocation)
@@ -259,8 +265,10 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
 
 
 def prune(source: Source, count: int, config: ReduceConfig, progress: Progress | None,
-          seconds: dict) -> tuple[Source, int, Progress | None]:
-    """The source without its negligible Gaussians (`ReduceConfig.prune`).
+          seconds: dict, cameras: Sequence[Camera] | None = None
+          ) -> tuple[Source, int, Progress | None]:
+    """The source without its negligible Gaussians (`ReduceConfig.prune`), measured over
+    `cameras` (None: the data-free orbit rig).
 
     Returns:
       (the source to reduce, Gaussians dropped, the progress callback for the blocks,
@@ -270,11 +278,16 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
     if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
         return source, 0, progress
     t = time.perf_counter()
-    views = config.prune_views
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
-    drop = visibility.droppable(  # the pass reports (views done, views) itself
-        visibility.orbit_contributions(scene, views, config.prune_size, progress=progress),
-        config.prune, keep_at_least=count)
+    if cameras is None:  # the passes report (views done, views) themselves
+        views = config.prune_views
+        hits = visibility.orbit_contributions(scene, views, config.prune_size,
+                                              progress=progress)
+    else:
+        views = len(cameras)
+        hits = visibility.camera_contributions(scene, cameras, config.prune_size,
+                                               progress=progress)
+    drop = visibility.droppable(hits, config.prune, keep_at_least=count)
     seconds["prune"] = time.perf_counter() - t
     if progress is not None:
         def blocks_progress(done: int, total: int) -> None:
@@ -394,7 +407,8 @@ def reduce_info(plan: Plan, stats: BlockStats, config: ReduceConfig,
 def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None,
            config: ReduceConfig = ReduceConfig(), progress: Progress | None = None,
            blocks: partition.Blocks | None = None,
-           allocation: Allocation = block_quotas) -> tuple[Scene, ReduceInfo]:
+           allocation: Allocation = block_quotas,
+           prune_cameras: Sequence[Camera] | None = None) -> tuple[Scene, ReduceInfo]:
     """Reduce a scene to `count` (or floor(ratio * n)) Gaussians with GHAP.
 
     Blocks are solved `config.batch_size` at a time, so peak memory stays bounded for
@@ -409,7 +423,8 @@ def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None
       count: exact number to keep, in [1, n].
       config: settings.
       progress: optional callback(blocks_done, blocks_total) called after each batch.
-      blocks, allocation: a precomputed partition and the quota rule (see `run`).
+      blocks, allocation, prune_cameras: a precomputed partition, the quota rule and the
+        pruning pass's cameras (see `run`).
 
     Returns:
       (the reduced scene with exactly `count` Gaussians, each carrying mass, as host
@@ -421,7 +436,8 @@ def reduce(scene: Scene, *, ratio: float | None = None, count: int | None = None
     """
     sink = MemorySink()
     info = run(MemorySource(scene), sink, ratio=ratio, count=count, config=config,
-               progress=progress, blocks=blocks, allocation=allocation)
+               progress=progress, blocks=blocks, allocation=allocation,
+               prune_cameras=prune_cameras)
     return sink.scene, info
 
 

@@ -80,7 +80,9 @@ class ReduceConfig:
         turns it off; done by the host driver only (a pure `functional.reduce` keeps its
         static shapes and does not prune), and skipped above
         `visibility.PRUNE_MAX_GAUSSIANS` Gaussians or with a precomputed partition.
-      prune_views, prune_size: the contribution pass's orbit rig.
+      prune_views, prune_size: the contribution pass's orbit rig; given cameras
+        (`driver.run(prune_cameras=...)`, `compact --cameras`) are shrunk to at most
+        `prune_size` px on their longer side instead.
       shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
         XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """

@@ -13,12 +13,12 @@ Host-level (renders, then NumPy); not traced.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
 from ghap_jax import splat
-from ghap_jax.cameras import orbit_cameras
+from ghap_jax.cameras import Camera, orbit_cameras, resize
 from ghap_jax.scene import Scene
 
 # Scenes above this many Gaussians are not pruned: the contribution pass renders the
@@ -55,4 +55,23 @@ def orbit_contributions(scene: Scene, views: int, size: int,
     """(n,) float64 contribution of every Gaussian over `views` orbit cameras of size^2 px
     (`cameras.orbit_cameras`, seed `PRUNE_SEED`)."""
     cams = orbit_cameras(scene, views, size, size, seed=PRUNE_SEED).cameras
-    return np.asarray(splat.contributions(scene, cams, progress=progress), np.float64)
+    return camera_contributions(scene, cams, size, progress=progress)
+
+
+def camera_contributions(scene: Scene, cameras: Sequence[Camera], size: int,
+                         progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """(n,) float64 contribution of every Gaussian over `cameras`, each shrunk (same field
+    of view) so that its longer side is at most `size` px.
+
+    With the scene's own cameras (an inside-out capture: a room seen from within) this is
+    the pass to use; an orbit from outside would see only the outside of the walls."""
+    shrunk = [_at_most(cam, size) for cam in cameras]
+    return np.asarray(splat.contributions(scene, shrunk, progress=progress), np.float64)
+
+
+def _at_most(camera: Camera, size: int) -> Camera:
+    scale = size / max(camera.width, camera.height)
+    if scale >= 1.0:
+        return camera
+    return resize(camera, max(1, round(camera.width * scale)),
+                  max(1, round(camera.height * scale)))

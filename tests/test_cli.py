@@ -28,7 +28,7 @@ def test_info_json(capsys):
 def test_reduce_json_and_output(tmp_path, capsys):
     out = tmp_path / "small.ply"
     assert run("reduce", DONUT, out, "--ratio", 0.1, "--json", "--cost", "kl",
-               "--appearance", "blend", "--seed", 3) == 0
+               "--appearance", "blend", "--seed", 3, "--prune", 0) == 0
     report = json.loads(capsys.readouterr().out)
     for key in ("input_count", "output_count", "seconds", "iterations_mean", "objective",
                 "reseeded"):
@@ -151,7 +151,7 @@ def test_disk_full_is_a_data_error_and_leaves_nothing(tmp_path, capsys, stream):
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
     resource.setrlimit(resource.RLIMIT_FSIZE, (2_048, hard))  # the 50-Gaussian output: 12 KB
     try:
-        code = run("reduce", src, out, "--count", 50, stream)
+        code = run("reduce", src, out, "--count", 50, "--prune", 0, stream)
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
     err = capsys.readouterr().err.strip()
@@ -172,7 +172,7 @@ def test_permission_denied_is_a_data_error_and_leaves_nothing(tmp_path, capsys, 
     src, out = tmp_path / "in.ply", tmp_path / "out.ply"
     _small_ply(src)
     monkeypatch.setattr(os, "replace", denied)
-    assert run("reduce", src, out, "--count", 50, stream) == 1
+    assert run("reduce", src, out, "--count", 50, "--prune", 0, stream) == 1
     err = capsys.readouterr().err.strip()
     assert f"{out}: Permission denied" in err and len(err.splitlines()) == 1
     assert [p.name for p in tmp_path.iterdir()] == ["in.ply"]
@@ -233,6 +233,7 @@ def test_on_invalid_drop(tmp_path, capsys):
     src = tmp_path / "nan.ply"
     _nan_ply(src)
     assert run("reduce", src, tmp_path / "o.ply", "--count", 50) == 1
-    assert run("reduce", src, tmp_path / "o.ply", "--count", 50, "--on-invalid", "drop") == 0
+    assert run("reduce", src, tmp_path / "o.ply", "--count", 50, "--on-invalid", "drop",
+               "--prune", 0) == 0
     assert "dropped 1 Gaussians" in capsys.readouterr().err
     assert read_scene(tmp_path / "o.ply").count == 50

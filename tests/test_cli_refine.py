@@ -48,6 +48,7 @@ def test_compact_json(tmp_path, capsys):
                *SMALL, "--json") == 0
     report = json.loads(capsys.readouterr().out)
     assert report["input_count"] == 45_624 and report["output_count"] == 2000
+    assert 0 < report["pruned"] < 45_624 - 2000  # the default drops the unseen first
     for key in ("reduce_seconds", "refine_seconds", "targets_seconds", "before", "after"):
         assert key in report
     assert {"psnr", "psnr_masked", "ssim", "lpips"} <= set(report["after"])
@@ -150,6 +151,45 @@ def test_interrupt_while_the_teacher_renders_stops_the_compile_thread(tmp_path, 
     assert run("refine", sub_ply, out, "--teacher", DONUT, "--steps", 2, *SMALL) == 130
     assert seen == {"stopped": True} and time.monotonic() - t0 < 25.0
     assert "interrupted" in capsys.readouterr().err and not out.exists()
+
+
+def test_compact_renders_the_teacher_while_reducing_and_stops_it_on_interrupt(
+        tmp_path, monkeypatch, capsys):
+    import importlib
+    import threading
+    import time
+
+    from ghap_jax import targets as targets_mod
+
+    seen = {"views": 0}
+    started = threading.Event()
+
+    def rendering(*args, progress, **kwargs):  # stands in for the teacher's renders
+        started.set()
+        deadline = time.monotonic() + 30.0
+        try:
+            while time.monotonic() < deadline:
+                progress(seen["views"], 1000)
+                seen["views"] += 1
+                time.sleep(0.01)
+        except Exception as err:  # the caller gave up: no more views
+            seen["stopped_by"] = type(err).__name__
+            raise
+        return None
+
+    def interrupted(*args, **kwargs):  # the reduction, while the teacher renders
+        assert started.wait(20.0)
+        time.sleep(0.1)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(targets_mod, "teacher_targets", rendering)
+    monkeypatch.setattr(importlib.import_module("ghap_jax.driver"), "reduce", interrupted)
+    out = tmp_path / "o.ply"
+    t0 = time.monotonic()
+    assert run("compact", DONUT, out, "--count", 2000, "--steps", 2, *SMALL) == 130
+    assert seen["views"] > 1 and seen["stopped_by"] == "_Cancelled"
+    assert time.monotonic() - t0 < 25.0
+    assert "interrupted" in capsys.readouterr().err and list(tmp_path.iterdir()) == []
 
 
 def test_existing_output_needs_force(tmp_path, sub_ply, capsys):

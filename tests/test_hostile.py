@@ -28,10 +28,12 @@ from ghap_jax.scene import (
 )
 
 N = 3_000
-CONFIGS = {cost: ReduceConfig(gmr=GMRConfig(cost=cost, covariance_update="moment"))
+# "default" runs the contribution pass (ReduceConfig.prune) on every hostile case; the
+# other configurations test the merge itself and skip it (each pass compiles for its case)
+CONFIGS = {cost: ReduceConfig(gmr=GMRConfig(cost=cost, covariance_update="moment"), prune=0.0)
            for cost in ("frobenius", "kl")}
 CONFIGS["default"] = ReduceConfig()
-CONFIGS["ink"] = ReduceConfig(weight="ink", opacity="ink")
+CONFIGS["ink"] = ReduceConfig(weight="ink", opacity="ink", prune=0.0)
 
 
 def _base():

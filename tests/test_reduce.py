@@ -87,7 +87,7 @@ def _two_clusters():
 def test_blend_and_union_by_hand(cost):
     scene, alpha, sh_dc, sh_rest = _two_clusters()
     config = R.ReduceConfig(colour="blend", opacity="union", gmr=gmr.GMRConfig(cost=cost),
-                            partition=PartitionConfig(depth=0))
+                            partition=PartitionConfig(depth=0), prune=0.0)
     out, _ = R.reduce(scene, count=2, config=config)
     order = np.argsort(np.asarray(out.means)[:, 0])
     for k, members in enumerate([slice(0, 5), slice(5, 10)]):

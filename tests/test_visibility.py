@@ -103,3 +103,67 @@ def test_no_pruning_when_off_or_nothing_to_reduce(sh3):
 def test_prune_settings_are_checked(bad):
     with pytest.raises(ValueError, match="prune"):
         dataclasses.replace(gj.ReduceConfig(), **bad)
+
+
+def _room_with_an_object() -> tuple[Scene, np.ndarray]:
+    """An opaque room (a dense sphere shell) with a small poster inside it: (scene, the
+    poster's indices)."""
+    from test_rigs import _shell_scene
+
+    room = _shell_scene(3000)
+    rng = np.random.default_rng(5)
+    grid = np.linspace(-0.6, 0.6, 7)  # a poster facing the centre: nothing of it hidden
+    k = grid.size ** 2
+    thing = Scene(means=np.stack([*np.meshgrid(grid, grid), np.full((7, 7), 2.5)],
+                                 -1).reshape(k, 3).astype(np.float32),
+                  log_scales=np.full((k, 3), np.log(0.08), np.float32),
+                  quats=np.tile(np.float32([1, 0, 0, 0]), (k, 1)),
+                  opacity_logits=np.full(k, 3.0, np.float32),
+                  sh_dc=rng.normal(0, 1, (k, 3)).astype(np.float32),
+                  sh_rest=np.zeros((k, 0, 3), np.float32))
+    scene = Scene(**{f: np.concatenate([np.asarray(getattr(room, f)),
+                                        np.asarray(getattr(thing, f))])
+                     for f in ("means", "log_scales", "quats", "opacity_logits", "sh_dc",
+                               "sh_rest")})
+    return scene, np.arange(room.count, scene.count)
+
+
+def _inside_views() -> list:
+    from test_rigs import _inside_cameras
+
+    from ghap_jax.cameras import look_at, make_camera
+
+    cams = list(_inside_cameras(16, size=96).cameras)
+    for eye in ([0.0, 0, 0], [0.5, 0, 0], [0, 0.5, 0]):  # a few that face the object
+        R, t = look_at(np.float32(eye), np.float32([0, 0, 2.5]), (0.0, -1.0, 0.0))
+        cams.append(make_camera(R, t, 60.0, 60.0, 96, 96))
+    return cams
+
+
+def test_an_inside_out_capture_is_pruned_by_its_own_cameras():
+    scene, thing = _room_with_an_object()
+    cams = _inside_views()
+    count = 300
+    orbit = visibility.droppable(visibility.orbit_contributions(scene, 8, 64), 0.02, count)
+    inside = visibility.droppable(visibility.camera_contributions(scene, cams, 64), 0.02,
+                                  count)
+    assert np.isin(thing, orbit).all()  # from outside the walls hide it: all dropped
+    assert not np.isin(thing, inside).any()  # from inside it is seen
+    config = dataclasses.replace(gj.ReduceConfig(), prune_size=64, prune_views=8)
+    _, info = gj.reduce(scene, count=count, config=config, prune_cameras=cams)
+    _, info_orbit = gj.reduce(scene, count=count, config=config)
+    assert (info.pruned, info_orbit.pruned) == (inside.size, orbit.size)
+
+
+def test_given_cameras_are_shrunk_to_the_pass_size():
+    from ghap_jax import splat
+    from ghap_jax.cameras import resize
+
+    scene, _ = _room_with_an_object()
+    big = resize(_inside_views()[-1], 200, 100)
+    np.testing.assert_allclose(
+        visibility.camera_contributions(scene, [big], 64),
+        np.asarray(splat.contributions(scene, [resize(big, 64, 32)])), rtol=1e-6)
+    small = resize(big, 40, 20)  # already within the size: used as it is
+    np.testing.assert_allclose(visibility.camera_contributions(scene, [small], 64),
+                               np.asarray(splat.contributions(scene, [small])), rtol=1e-6)

@@ -4,8 +4,11 @@ stage with its progress bar, and the score report."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import threading
 import time
 from pathlib import Path
+from typing import Any, Callable, Iterator, NamedTuple
 
 from ghap_jax.cli._common import (
     EXIT_OK,
@@ -115,12 +118,42 @@ def skipped_frames(images) -> int:
     return missing
 
 
+class _Cancelled(Exception):
+    """Raised in the teacher's render thread when its caller gave up (an error, Ctrl-C)."""
+
+
 def targets(args: argparse.Namespace, teacher, student=None):
     """`targets.Targets` from --images (photographs; no cross-family rig) or from renders
-    of `teacher` (data-free rigs, or --cameras). Given `student` (the scene to refine), its
-    scoring programs compile on another thread while the teacher renders; the capacities
-    they were compiled for are kept in `args.scoring_capacities` for `refine_stage`."""
-    import threading
+    of `teacher` (data-free rigs, or --cameras); see `targets_ahead`."""
+    with targets_ahead(args, teacher) as pending:
+        return pending.wait(student)
+
+
+class PendingTargets(NamedTuple):
+    """Teacher targets being rendered (`targets_ahead`).
+
+    Attributes:
+      rigs: the `targets.Rigs` being rendered (None for photographs).
+      wait: wait(student=None) -> `targets.Targets`.
+    """
+
+    rigs: Any
+    wait: Callable
+
+
+@contextlib.contextmanager
+def targets_ahead(args: argparse.Namespace, teacher) -> Iterator[PendingTargets]:
+    """Start the teacher's renders on a thread now; yield `PendingTargets`, whose
+    `wait(student=None)` shows their progress bar (from the views already rendered), waits
+    and returns the `targets.Targets`. `compact` reduces meanwhile: the renders fill the
+    core that the reduction's single-threaded compilations leave idle.
+
+    Given `student` (the scene to refine), `wait` compiles its scoring programs on another
+    thread while the rest of the teacher renders; the capacities they were compiled for are
+    kept in `args.scoring_capacities` for `refine_stage`. Leaving the block early (an
+    error, Ctrl-C) stops the renders after the views in flight. Photographs (--images) are
+    loaded by `wait`.
+    """
     from concurrent.futures import ThreadPoolExecutor
 
     from ghap_jax.cameras import load_cameras
@@ -130,30 +163,57 @@ def targets(args: argparse.Namespace, teacher, student=None):
                                   teacher_targets)
 
     if getattr(args, "images", None):
-        args.skipped_frames = skipped_frames(args.images)
-        train, held = image_views(args.images, background=args.background,
-                                  downscale=args.downscale, limit=args.views,
-                                  heldout=args.heldout, skip_missing=True)
-        return Targets(train=[train], same_family=[held], validation=[], cross_family={})
+        def photographs(student=None):
+            args.skipped_frames = skipped_frames(args.images)
+            train, held = image_views(args.images, background=args.background,
+                                      downscale=args.downscale, limit=args.views,
+                                      heldout=args.heldout, skip_missing=True)
+            return Targets(train=[train], same_family=[held], validation=[], cross_family={})
+        yield PendingTargets(None, photographs)
+        return
     cameras = load_cameras(args.cameras) if getattr(args, "cameras", None) else None
     config = target_config(args, args.views)
     prebuilt = target_rigs(teacher, config, cameras=cameras)
-    failed = threading.Event()  # an interrupted or failed render: compile no further
-    with progress_bar("view", "teacher views") as progress, ThreadPoolExecutor(1) as pool:
-        # the compiler runs on one core while the teacher's renders use the rest; a failure
-        # there resurfaces (and is reported) when scoring compiles the same program
-        ahead = None if student is None else pool.submit(
-            compile_scene_scoring, student, prebuilt, background=args.background,
-            with_lpips=lpips_available(), stop=failed.is_set)
-        try:
-            got = teacher_targets(teacher, config, background=args.background,
-                                  progress=progress, prebuilt=prebuilt)
-        except BaseException:
-            failed.set()  # the pool's exit then waits for one program, not all of them
-            raise
-    if ahead is not None and ahead.exception() is None:
-        args.scoring_capacities = ahead.result()
-    return got
+    stop = threading.Event()  # the caller gave up: render and compile no further
+    lock, shown = threading.Lock(), {"bar": None, "seen": None}
+
+    def report(done: int, total: int) -> None:
+        if stop.is_set():
+            raise _Cancelled
+        with lock:
+            shown["seen"] = (done, total)
+            if shown["bar"] is not None:
+                shown["bar"](done, total)
+
+    pool = ThreadPoolExecutor(2)
+    rendering = pool.submit(teacher_targets, teacher, config, background=args.background,
+                            progress=report, prebuilt=prebuilt)
+
+    def wait(student=None):
+        with progress_bar("view", "teacher views") as bar:
+            with lock:
+                shown["bar"] = bar
+                if shown["seen"] is not None:
+                    bar(*shown["seen"])
+            # the compiler runs on one core while the teacher's renders use the rest; a
+            # failure there resurfaces (and is reported) when scoring compiles it again
+            ahead = None if student is None else pool.submit(
+                compile_scene_scoring, student, prebuilt, background=args.background,
+                with_lpips=lpips_available(), stop=stop.is_set)
+            try:
+                got = rendering.result()
+            finally:
+                with lock:
+                    shown["bar"] = None
+        if ahead is not None and ahead.exception() is None:
+            args.scoring_capacities = ahead.result()
+        return got
+
+    try:
+        yield PendingTargets(prebuilt, wait)
+    finally:
+        stop.set()  # a no-op once both are done; else they end after the work in flight
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def default_crop(args: argparse.Namespace) -> int:

@@ -48,18 +48,23 @@ def run(args: argparse.Namespace) -> int:
     refine_config = _views.refine_config(args, args.steps)
     t0 = time.perf_counter()
     scene = read_scene(str(inp), args.on_invalid)
-    reduced, info = reduce_scene(args, scene, inp, config)
-    t_reduce = time.perf_counter() - t0
-    t1 = time.perf_counter()
     args.views = None if args.images else args.teacher_views
-    targets = _views.targets(args, scene, reduced)
+    with _views.targets_ahead(args, scene) as pending:  # renders while reducing
+        # with the scene's cameras, pruning sees what the teacher trains on (no orbit:
+        # from outside, an inside-out capture's contents are hidden)
+        cameras = pending.rigs.train.cameras if args.cameras else None
+        reduced, info = reduce_scene(args, scene, inp, config, prune_cameras=cameras)
+        t_reduce = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        targets = pending.wait(reduced)
     t_targets = time.perf_counter() - t1
     refined, _, fields = _views.refine_stage(reduced, targets, args, refine_config)
     summary = (f"{inp} -> {out}: {info.input_count:,} -> {info.output_count:,} Gaussians; "
-               f"reduction ({args.method}) {t_reduce:.1f} s, targets {t_targets:.1f} s, "
+               f"reduction ({args.method}) {t_reduce:.1f} s, then targets {t_targets:.1f} s "
+               f"(rendered from the start), "
                f"refinement {fields['refine_seconds']:.1f} s ({args.steps} steps of "
                f"{args.batch} on {fields['train_views']} views)")
     return _views.write_refined(args, refined, out, t0, summary,
                                 input_count=info.input_count, output_count=info.output_count,
-                                method=args.method, reduce_seconds=round(t_reduce, 3),
+                                pruned=getattr(info, "pruned", 0), method=args.method, reduce_seconds=round(t_reduce, 3),
                                 targets_seconds=round(t_targets, 3), **fields)
