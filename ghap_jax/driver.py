@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import allocation as quota_rules
-from ghap_jax import partition, visibility
+from ghap_jax import partition, splat, visibility
 from ghap_jax.cameras import Camera
 from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
@@ -77,6 +77,9 @@ class ReduceInfo(NamedTuple):
       filled: components left empty by the loop and filled from the heaviest members.
       pruned: Gaussians dropped as negligible before merging (`ReduceConfig.prune`);
         seconds then also holds "prune" (the contribution pass).
+      colour_weight: the colour weight the blocks were solved with (the one chosen by
+        `ReduceConfig.colour_choice`, seconds then also holding "choose": the renders
+        that ranked them; else `gmr.colour_weight`).
     """
 
     input_count: int
@@ -92,6 +95,7 @@ class ReduceInfo(NamedTuple):
     seconds: dict
     filled: int = 0
     pruned: int = 0
+    colour_weight: float = 0.0
 
 
 class FileReduceInfo(NamedTuple):
@@ -237,10 +241,10 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
     depth = None if blocks is None else int(np.log2(blocks.index.shape[0]))
     plan = make_plan(source.count, config, ratio=ratio, count=count, allocation=allocation,
                      depth=depth)
-    pruned = 0
+    pruned, rig = 0, None
     if blocks is None:
-        source, pruned, progress = prune(source, plan.count, config, progress, seconds,
-                                         prune_cameras)
+        source, pruned, progress, rig = prune(source, plan.count, config, progress, seconds,
+                                              prune_cameras)
     n = source.count
     if pruned:
         plan = make_plan(n, config, count=plan.count, allocation=allocation)
@@ -258,35 +262,36 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
         plan = make_plan(n, config, count=plan.count, allocation=lambda *_: quotas,
                          depth=plan.depth)
         seconds["allocate"] = time.perf_counter() - t1
-    stats = _solve_into(source, sink, blocks, plan, config, progress, seconds)
+    if rig is not None and len(config.colour_choice) > 1:
+        stats, weight = _solve_choosing(source, sink, blocks, plan, config, progress,
+                                        seconds, rig)
+    else:
+        stats = _solve_into(source, sink, blocks, plan, config, progress, seconds)
+        weight = config.gmr.colour_weight
     seconds["total"] = time.perf_counter() - t0
-    return reduce_info(plan, stats, config, seconds)._replace(input_count=n + pruned,
-                                                              pruned=pruned)
+    return reduce_info(plan, stats, config, seconds)._replace(
+        input_count=n + pruned, pruned=pruned, colour_weight=weight)
 
 
 def prune(source: Source, count: int, config: ReduceConfig, progress: Progress | None,
           seconds: dict, cameras: Sequence[Camera] | None = None
-          ) -> tuple[Source, int, Progress | None]:
+          ) -> tuple[Source, int, Progress | None, tuple | None]:
     """The source without its negligible Gaussians (`ReduceConfig.prune`), measured over
     `cameras` (None: the data-free orbit rig).
 
     Returns:
       (the source to reduce, Gaussians dropped, the progress callback for the blocks,
-      offset by the pass's views so one bar covers both).
+      offset by the pass's views so one bar covers both, and the pass's (cameras, whole
+      scene) when it ran, else None).
     """
     n = source.count
     if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
-        return source, 0, progress
+        return source, 0, progress, None
     t = time.perf_counter()
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
-    if cameras is None:  # the passes report (views done, views) themselves
-        views = config.prune_views
-        hits = visibility.orbit_contributions(scene, views, config.prune_size,
-                                              progress=progress)
-    else:
-        views = len(cameras)
-        hits = visibility.camera_contributions(scene, cameras, config.prune_size,
-                                               progress=progress)
+    cams = visibility.pass_cameras(scene, config.prune_views, config.prune_size, cameras)
+    views = len(cams)
+    hits = np.asarray(splat.contributions(scene, cams, progress=progress), np.float64)
     drop = visibility.droppable(hits, config.prune, keep_at_least=count)
     seconds["prune"] = time.perf_counter() - t
     if progress is not None:
@@ -294,10 +299,42 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
             progress(views + done, views + total)
     else:
         blocks_progress = None
+    rig = (cams, scene)
     if drop.size == 0:
-        return source, 0, blocks_progress
+        return source, 0, blocks_progress, rig
     return SubsetSource(source, np.setdiff1d(np.arange(n), drop)), int(drop.size), \
-        blocks_progress
+        blocks_progress, rig
+
+
+def _solve_choosing(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan,
+                    config: ReduceConfig, progress: Progress | None, seconds: dict,
+                    rig: tuple) -> tuple[BlockStats, float]:
+    """Solve once per weight of `config.colour_choice` and put the reduction that renders
+    closest to the whole scene on the pruning pass's cameras into `sink` (ties: the
+    first). Returns its stats and weight."""
+    cams, whole = rig
+    t = time.perf_counter()
+    references = visibility.render_references(whole, cams)
+    seconds["choose"] = time.perf_counter() - t
+    k = len(config.colour_choice)
+    best = None
+    for i, weight in enumerate(config.colour_choice):
+        candidate = dataclasses.replace(
+            config, gmr=dataclasses.replace(config.gmr, colour_weight=weight))
+        step = None if progress is None else \
+            (lambda done, total, i=i: progress(i * total + done, k * total))
+        got = MemorySink()
+        stats = _solve_into(source, got, blocks, plan, candidate, step, seconds)
+        t = time.perf_counter()
+        score = visibility.rig_psnr(got.scene, cams, references)
+        seconds["choose"] += time.perf_counter() - t
+        if best is None or score > best[0]:
+            best = (score, weight, got.scene, stats)
+    _, weight, rows, stats = best
+    sink.begin(plan.count)
+    sink.append(rows)
+    sink.finish()
+    return stats, weight
 
 
 class _Discard:

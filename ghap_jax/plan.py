@@ -80,6 +80,14 @@ class ReduceConfig:
         turns it off; done by the host driver only (a pure `functional.reduce` keeps its
         static shapes and does not prune), and skipped above
         `visibility.PRUNE_MAX_GAUSSIANS` Gaussians or with a precomputed partition.
+      colour_choice: colour weights (`GMRConfig.colour_weight`) to choose from: when the
+        pruning pass runs and this holds two or more, the blocks are solved once per
+        weight and the reduction whose renders are closest (mean PSNR) to the full
+        scene's on the pass's cameras is kept (`ReduceInfo.colour_weight`); otherwise
+        `gmr.colour_weight` is used. The colour term helps scenes with sharp colour
+        edges (the biker's logo on black leather) and costs smooth ones (the donut);
+        the default chooses between none and 0.25 (benchmarks/RESULTS.md, "Eighth
+        session"). Empty: always `gmr.colour_weight`.
       prune_views, prune_size: the contribution pass's orbit rig; given cameras
         (`driver.run(prune_cameras=...)`, `compact --cameras`) are shrunk to at most
         `prune_size` px on their longer side instead.
@@ -103,6 +111,7 @@ class ReduceConfig:
     prune: float = 0.02
     prune_views: int = 16
     prune_size: int = 128
+    colour_choice: tuple[float, ...] = (0.0, 0.25)
 
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
@@ -120,6 +129,9 @@ class ReduceConfig:
             raise ValueError(f"first_pass_iters must be positive, got {self.first_pass_iters}")
         if not 0.0 <= self.prune < 1.0:
             raise ValueError(f"prune must be in [0, 1), got {self.prune}")
+        if any(not 0.0 <= w < float("inf") for w in self.colour_choice):
+            raise ValueError(f"colour_choice must hold finite weights >= 0, got "
+                             f"{self.colour_choice}")
         if self.prune_views < 1 or self.prune_size < 8:
             raise ValueError(f"prune needs at least 1 view of at least 8 px, got "
                              f"{self.prune_views} of {self.prune_size}")
@@ -128,11 +140,12 @@ class ReduceConfig:
     def reference(cls, **changes) -> "ReduceConfig":
         """The released code's recipe: frobenius cost with its exact barycentre (mean of
         covariances), depth 10, atol 1e-5, eigenvalue floor 1e-6, nearest-donor colour and
-        opacity, no pruning."""
+        opacity, no pruning and no colour term."""
         base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100,
                                      init="random", stop_on_cycle=False),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
-                   colour="nearest", opacity="nearest", min_variance=1e-6, prune=0.0)
+                   colour="nearest", opacity="nearest", min_variance=1e-6, prune=0.0,
+                   colour_choice=())
         return dataclasses.replace(base, **changes)
 
     @property

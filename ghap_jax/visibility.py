@@ -54,8 +54,8 @@ def orbit_contributions(scene: Scene, views: int, size: int,
                         progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """(n,) float64 contribution of every Gaussian over `views` orbit cameras of size^2 px
     (`cameras.orbit_cameras`, seed `PRUNE_SEED`)."""
-    cams = orbit_cameras(scene, views, size, size, seed=PRUNE_SEED).cameras
-    return camera_contributions(scene, cams, size, progress=progress)
+    return camera_contributions(scene, pass_cameras(scene, views, size), size,
+                                progress=progress)
 
 
 def camera_contributions(scene: Scene, cameras: Sequence[Camera], size: int,
@@ -65,7 +65,7 @@ def camera_contributions(scene: Scene, cameras: Sequence[Camera], size: int,
 
     With the scene's own cameras (an inside-out capture: a room seen from within) this is
     the pass to use; an orbit from outside would see only the outside of the walls."""
-    shrunk = [_at_most(cam, size) for cam in cameras]
+    shrunk = pass_cameras(scene, 0, size, cameras)
     return np.asarray(splat.contributions(scene, shrunk, progress=progress), np.float64)
 
 
@@ -75,3 +75,39 @@ def _at_most(camera: Camera, size: int) -> Camera:
         return camera
     return resize(camera, max(1, round(camera.width * scale)),
                   max(1, round(camera.height * scale)))
+
+
+def rig_psnr(scene: Scene, cameras: Sequence[Camera], references: Sequence[np.ndarray]) -> float:
+    """Mean over `cameras` of the PSNR (dB, black background) of `scene`'s renders against
+    `references` (e.g. `render_references` of the full scene); how `ReduceConfig.
+    colour_choice` ranks its candidates."""
+    scores = []
+    for image, ref in zip(render_references(scene, cameras), references):
+        mse = max(float(np.mean((image - ref) ** 2)), 1e-12)
+        scores.append(10.0 * np.log10(1.0 / mse))
+    return float(np.mean(scores))
+
+
+def render_references(scene: Scene, cameras: Sequence[Camera]) -> list[np.ndarray]:
+    """(H, W, 3) float64 renders of `scene` (black background), one per camera; the
+    cameras of one size share one capacity (one compiled renderer per size)."""
+    capacity = {}
+    for cam in cameras:
+        capacity.setdefault((cam.width, cam.height), []).append(cam)
+    capacity = {size: splat.estimate_capacity(scene, cams) for size, cams in capacity.items()}
+    images = []
+    for cam in cameras:
+        out, used = splat.render_with_capacity(scene, cam,
+                                               capacity=capacity[(cam.width, cam.height)])
+        capacity[(cam.width, cam.height)] = used  # a grown capacity serves the rest
+        images.append(np.asarray(out.image, np.float64))
+    return images
+
+
+def pass_cameras(scene: Scene, views: int, size: int,
+                 cameras: Sequence[Camera] | None = None) -> list[Camera]:
+    """The cameras of the pruning pass: `cameras` shrunk to at most `size` px, or `views`
+    orbit cameras of size^2 px (seed `PRUNE_SEED`)."""
+    if cameras is None:
+        return list(orbit_cameras(scene, views, size, size, seed=PRUNE_SEED).cameras)
+    return [_at_most(cam, size) for cam in cameras]

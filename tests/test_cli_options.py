@@ -46,8 +46,11 @@ def test_each_ghap_flag_sets_exactly_its_field(opt):
     got = _leaves(options.reduce_config(_parse(opt.flag, value)))
     assert got[opt.field] == value and got[opt.field] != default[opt.field]
     changed = {k for k in default if got[k] != default[k]}
-    # --appearance sets colour and opacity; --block-size clears an explicit depth
-    allowed = {"--appearance": {"colour", "opacity"}}.get(opt.flag, {opt.field})
+    # --appearance sets colour and opacity; --block-size clears an explicit depth; a
+    # --colour-weight given replaces the automatic choice between weights
+    allowed = {"--appearance": {"colour", "opacity"},
+               "--colour-weight": {"gmr.colour_weight", "colour_choice"}}.get(opt.flag,
+                                                                             {opt.field})
     assert changed == allowed
 
 

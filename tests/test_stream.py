@@ -200,10 +200,11 @@ def test_progress_reports_every_block(tmp_path):
     info = driver.reduce_file(DONUT, tmp_path / "o.ply", ratio=0.1, config=SMALL_BATCHES,
                               progress=lambda done, total: seen.append((done, total)))
     views, blocks = SMALL_BATCHES.prune_views, info.reduce.num_blocks
-    assert info.reduce.pruned > 0  # one bar: the pruning pass's views, then the blocks
+    # one bar: the pruning pass's views, then the blocks once per colour weight tried
+    assert info.reduce.pruned > 0 and len(SMALL_BATCHES.colour_choice) == 2
     assert seen[:views] == [(i, views) for i in range(1, views + 1)]
-    total = views + blocks
-    assert seen[-1] == (total, total) and len(seen) == views + -(-blocks // 32)  # 48 -> 2^5
+    total = views + 2 * blocks
+    assert seen[-1] == (total, total) and len(seen) == views + 2 * -(-blocks // 32)  # 48 -> 32
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
 
 

@@ -64,8 +64,10 @@ def sh3():
 
 
 def test_pruned_reduction_is_ghap_of_the_kept_gaussians(sh3):
-    """With pruning, reduce = prune=0 GHAP of exactly the Gaussians the pass keeps."""
-    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64)
+    """With pruning, reduce = prune=0 GHAP of exactly the Gaussians the pass keeps (one
+    colour weight here: the choice between weights has its own test below)."""
+    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64,
+                                 colour_choice=())
     count = 900
     hits = visibility.orbit_contributions(sh3, 4, 64)
     drop = visibility.droppable(hits, config.prune, keep_at_least=count)
@@ -167,3 +169,48 @@ def test_given_cameras_are_shrunk_to_the_pass_size():
     small = resize(big, 40, 20)  # already within the size: used as it is
     np.testing.assert_allclose(visibility.camera_contributions(scene, [small], 64),
                                np.asarray(splat.contributions(scene, [small])), rtol=1e-6)
+
+
+def test_colour_choice_keeps_the_weight_that_renders_closest(sh3):
+    """The default solves once per `colour_choice` weight and keeps the reduction with the
+    best mean PSNR against the full scene on the pruning pass's cameras."""
+    from ghap_jax import splat
+
+    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64)
+    assert len(config.colour_choice) == 2
+    count = 900
+    seen = []
+    ours, info = gj.reduce(sh3, count=count, config=config,
+                           progress=lambda done, total: seen.append((done, total)))
+    cams = visibility.pass_cameras(sh3, 4, 64)
+    full = [np.asarray(splat.render(sh3, c).image, np.float64) for c in cams]
+    scores, scenes = {}, {}
+    for w in config.colour_choice:
+        fixed = dataclasses.replace(config, colour_choice=(),
+                                    gmr=dataclasses.replace(config.gmr, colour_weight=w))
+        scenes[w], fixed_info = gj.reduce(sh3, count=count, config=fixed)
+        assert fixed_info.colour_weight == w and "choose" not in fixed_info.seconds
+        mses = [np.mean((np.asarray(splat.render(scenes[w], c).image, np.float64) - f) ** 2)
+                for c, f in zip(cams, full)]
+        scores[w] = np.mean([10 * np.log10(1 / m) for m in mses])
+    a, b = config.colour_choice
+    assert not np.array_equal(scenes[a].means, scenes[b].means)  # two distinct candidates
+    best = max(scores, key=scores.get)
+    assert info.colour_weight == best and "choose" in info.seconds
+    for x, y in zip(ours.__dict__.values(), scenes[best].__dict__.values()):
+        if not isinstance(x, dict):  # the extras (SH-3's normals) are copied from donors
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # one bar: the pass's 4 views, then the blocks once per candidate
+    blocks = info.num_blocks
+    assert seen[:4] == [(v, 4) for v in range(1, 5)]
+    assert seen[-1] == (4 + 2 * blocks, 4 + 2 * blocks)
+    assert all(d <= e for (d, _), (e, _) in zip(seen, seen[1:]))
+
+
+def test_no_colour_choice_without_the_pass(sh3):
+    config = dataclasses.replace(gj.ReduceConfig(), prune=0.0)
+    _, info = gj.reduce(sh3, count=900, config=config)
+    assert info.colour_weight == config.gmr.colour_weight == 0.0
+    assert "choose" not in info.seconds and info.pruned == 0
+    with pytest.raises(ValueError, match="colour_choice"):
+        gj.ReduceConfig(colour_choice=(0.0, -1.0))

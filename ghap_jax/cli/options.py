@@ -107,8 +107,10 @@ OPTIONS: tuple[Option, ...] = (
            "rendered contributions on 16 data-free orbit views add up to at most this "
            "share of the total (default 0.02; 0: off)", float),
     Option("--colour-weight", "gmr.colour_weight", "weight of a colour term in the cost, "
-           "so clusters do not mix light and dark members (default 0; 0.25-0.5 helped the "
-           "biker, cost the donut, benchmarks/RESULTS.md)", float),
+           "so clusters do not mix light and dark members (default: 0 or 0.25, whichever "
+           "renders closer to the input on the pruning pass's views; given, that weight "
+           "alone)", float,
+           fields=lambda v: {"gmr.colour_weight": v, "colour_choice": ()}),
     Option("--preset", "", "default, or reference: the released code's recipe (depth 10, "
            "atol 1e-5, mean covariance, nearest-donor appearance)",
            choices=("default", "reference")),

@@ -151,11 +151,13 @@ def method_report(info, config) -> tuple[dict, str]:
         "frobenius_unit": config.gmr.frobenius_unit,
         "colour": config.colour, "opacity": config.opacity, "weight": config.weight,
         "prune": config.prune, "pruned": info.pruned,
-        "colour_weight": config.gmr.colour_weight,
+        "colour_weight": info.colour_weight, "colour_choice": list(config.colour_choice),
     }
     words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
              f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
     if info.pruned:
         words = f"{info.pruned:,} unseen or faint Gaussians dropped first, " + words
+    if len(config.colour_choice) > 1 and "choose" in info.seconds:
+        words += f", colour weight {info.colour_weight:g} chosen"
     return fields, words
 
