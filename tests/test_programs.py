@@ -131,7 +131,8 @@ def test_second_command_line_process_loads_the_exported_program(small, tmp_path)
     for k in range(2):
         out = tmp_path / f"out{k}.ply"
         run = subprocess.run([sys.executable, "-m", "ghap_jax.cli", "reduce", str(scene),
-                              str(out), "--ratio", "0.1"], env=env, capture_output=True,
+                              str(out), "--ratio", "0.1", "--prune", "0"],  # one program
+                             env=env, capture_output=True,
                              text=True, timeout=300)
         assert run.returncode == 0, run.stderr[-2000:]
         outs.append(out.read_bytes())
