@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import allocation as quota_rules
-from ghap_jax import partition, splat, visibility
+from ghap_jax import partition, visibility
 from ghap_jax.cameras import Camera
 from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
@@ -291,7 +291,7 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
     cams = visibility.pass_cameras(scene, config.prune_views, config.prune_size, cameras)
     views = len(cams)
-    hits = np.asarray(splat.contributions(scene, cams, progress=progress), np.float64)
+    hits = visibility.camera_contributions(scene, cams, config.prune_size, progress=progress)
     drop = visibility.droppable(hits, config.prune, keep_at_least=count)
     seconds["prune"] = time.perf_counter() - t
     if progress is not None:
