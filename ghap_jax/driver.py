@@ -281,8 +281,8 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
 
     Returns:
       (the source to reduce, Gaussians dropped, the progress callback for the blocks,
-      offset by the pass's views so one bar covers both, and the pass's (cameras, whole
-      scene) when it ran, else None).
+      offset by the pass's views so one bar covers both, and the pass's (cameras, the
+      whole scene's images on them) when it ran, else None).
     """
     n = source.count
     if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
@@ -291,7 +291,8 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
     cams = visibility.pass_cameras(scene, config.prune_views, config.prune_size, cameras)
     views = len(cams)
-    hits = visibility.camera_contributions(scene, cams, config.prune_size, progress=progress)
+    hits, images = visibility.camera_contributions(scene, cams, config.prune_size,
+                                                   progress=progress, return_images=True)
     drop = visibility.droppable(hits, config.prune, keep_at_least=count)
     seconds["prune"] = time.perf_counter() - t
     if progress is not None:
@@ -299,7 +300,7 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
             progress(views + done, views + total)
     else:
         blocks_progress = None
-    rig = (cams, scene)
+    rig = (cams, images)
     if drop.size == 0:
         return source, 0, blocks_progress, rig
     return SubsetSource(source, np.setdiff1d(np.arange(n), drop)), int(drop.size), \
@@ -312,19 +313,18 @@ def _solve_choosing(source: Source, sink: Sink, blocks: partition.Blocks, plan: 
     """Solve once per weight of `config.colour_choice` and put the reduction that renders
     closest to the whole scene on the pruning pass's cameras into `sink` (ties: the
     first). Returns its stats and weight."""
-    cams, whole = rig
-    t = time.perf_counter()
-    references = visibility.render_references(whole, cams)
-    seconds["choose"] = time.perf_counter() - t
+    cams, references = rig
+    seconds["choose"] = 0.0
     k = len(config.colour_choice)
+    # The term on for every candidate (its weight traced): one program solves them all.
+    switched = dataclasses.replace(
+        config, gmr=dataclasses.replace(config.gmr, colour_weight=max(config.colour_choice)))
     best = None
     for i, weight in enumerate(config.colour_choice):
-        candidate = dataclasses.replace(
-            config, gmr=dataclasses.replace(config.gmr, colour_weight=weight))
         step = None if progress is None else \
             (lambda done, total, i=i: progress(i * total + done, k * total))
         got = MemorySink()
-        stats = _solve_into(source, got, blocks, plan, candidate, step, seconds)
+        stats = _solve_into(source, got, blocks, plan, switched, step, seconds, weight)
         t = time.perf_counter()
         score = visibility.rig_psnr(got.scene, cams, references)
         seconds["choose"] += time.perf_counter() - t
@@ -378,12 +378,22 @@ def error_quotas(source: Source, blocks: partition.Blocks, plan: Plan,
 
 
 def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan,
-                config: ReduceConfig, progress: Progress | None, seconds: dict) -> BlockStats:
+                config: ReduceConfig, progress: Progress | None, seconds: dict,
+                colour_weight: float | None = None) -> BlockStats:
+    """Solve every block of `plan` in batches into `sink`; returns the blocks' stats.
+
+    The colour weight (`colour_weight`, else `config.gmr.colour_weight`; read when the
+    latter is > 0) is a traced argument of the batch program, so every weight > 0 shares
+    one compiled program.
+    """
     place = _placement(config.shard)
     num_blocks, m = plan.num_blocks, plan.components
     b = batch_blocks(config, num_blocks, place.devices)
     keys = np.asarray(_block_keys(config.seed, num_blocks))
     settings = config.solve_settings
+    if settings.gmr.colour_weight > 0:  # on, at the traced weight
+        settings = settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
+    weight = np.float32(config.gmr.colour_weight if colour_weight is None else colour_weight)
     starts = range(0, num_blocks, b)
     program = None
 
@@ -397,8 +407,9 @@ def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan
         args = place.put((rows, blocks.mask[sel], plan.quotas[sel].astype(np.int32),
                           keys[sel]))
         if program is None:  # every batch has the same shapes
-            program = batch_program(args, m, settings, sharded=place.blocks is not None)
-        return program(*args)
+            program = batch_program((*args, weight), m, settings,
+                                    sharded=place.blocks is not None)
+        return program(*args, weight)
 
     sink.begin(plan.count)
     parts = []

@@ -132,7 +132,8 @@ def fill_empty(frame: gmr.BlockFrame, result: gmr.BlockResult,
 
 
 def reduce_rows(rows: Scene, mask: jax.Array, quotas: jax.Array, keys: jax.Array, m: int,
-                settings: SolveSettings, chunk: int | None = None) -> tuple[Scene, BlockStats]:
+                settings: SolveSettings, chunk: int | None = None,
+                colour_weight: jax.Array | None = None) -> tuple[Scene, BlockStats]:
     """Reduce b gathered blocks: weights, frames, loops, filling and appearance, in one go.
 
     Args:
@@ -143,6 +144,8 @@ def reduce_rows(rows: Scene, mask: jax.Array, quotas: jax.Array, keys: jax.Array
       m: static component slots per block (>= max quota, <= s).
       settings: static settings (`ReduceConfig.solve_settings`).
       chunk: blocks per vmapped step of the first pass (None: all at once).
+      colour_weight: () traced weight of the colour term, read when
+        `settings.gmr.colour_weight` > 0 (None: that static weight).
 
     Returns:
       (the b * m merged Gaussians, component j of block k at row k * m + j; slots past a
@@ -151,7 +154,9 @@ def reduce_rows(rows: Scene, mask: jax.Array, quotas: jax.Array, keys: jax.Array
     b, s = mask.shape
     covs = covariances(rows).reshape(b, s, 3, 3)
     weights = appearance.clustering_weights(rows, settings.weight, settings.min_weight)
-    frames = jax.vmap(functools.partial(gmr.block_frame, m=m, config=settings.gmr))(
+    # The weight is closed over, not mapped: one value for every block.
+    frames = jax.vmap(functools.partial(gmr.block_frame, m=m, config=settings.gmr,
+                                        colour_weight=colour_weight))(
         rows.means.reshape(b, s, 3), covs, jnp.where(mask, weights.reshape(b, s), 0.0),
         mask, quotas, colours=appearance.mean_colours(rows).reshape(b, s, -1))
     states = solve_frames(frames, keys, settings, chunk)

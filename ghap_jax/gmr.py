@@ -68,7 +68,9 @@ class GMRConfig:
         lambda |c_i - c~_j|^2, with c the view-averaged colour vector passed to
         `block_frame` (components carry their members' weighted mean colour, the exact
         barycentre of the term), so a cluster does not mix a light member with a dark one.
-        0 (the reference) leaves the cost geometric only.
+        0 (the reference) leaves the cost geometric only. Any value > 0 switches the term
+        on; `block_frame` can then take the weight traced instead, so that one compiled
+        program serves every weight (0 included, which adds exact zeros to every cost).
     """
 
     cost: Cost = "frobenius"
@@ -392,17 +394,21 @@ class LoopState(NamedTuple):
 
 def block_frame(means: jax.Array, covs: jax.Array, weights: jax.Array, valid: jax.Array,
                 quota: jax.Array, m: int, config: GMRConfig,
-                colours: jax.Array | None = None) -> BlockFrame:
+                colours: jax.Array | None = None,
+                colour_weight: jax.Array | None = None) -> BlockFrame:
     """Move a padded block into the solver's frame (see `reduce_block` for the shapes).
 
-    `colours` (s, C) are read only with `config.colour_weight` > 0 (required then).
+    `colours` (s, C) are read only with `config.colour_weight` > 0 (required then), and
+    weighted by `colour_weight` (a traced () value >= 0) when given, else by
+    `config.colour_weight`.
     """
     s = means.shape[0]
     if config.colour_weight > 0:
         if colours is None:
             raise ValueError("colour_weight > 0 needs the Gaussians' colours")
         chex.assert_shape(colours, (s, None))
-        colours = jnp.sqrt(jnp.asarray(config.colour_weight, means.dtype)) * colours
+        weight = config.colour_weight if colour_weight is None else colour_weight
+        colours = jnp.sqrt(jnp.asarray(weight, means.dtype)) * colours
     else:
         colours = jnp.zeros((s, 0), means.dtype)
     chex.assert_shape([means, covs, weights, valid], [(s, 3), (s, 3, 3), (s,), (s,)])

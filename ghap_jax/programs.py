@@ -76,8 +76,8 @@ def _flat_program(tree, m: int, settings: SolveSettings, traced: list) -> Callab
     """reduce_rows over flat leaves (jax.export serializes no custom pytree nodes); the
     output's structure is appended to `traced` when it is traced."""
     def run(*leaves):
-        rows, mask, quotas, keys = jax.tree_util.tree_unflatten(tree, leaves)
-        out = reduce_rows(rows, mask, quotas, keys, m, settings)
+        rows, mask, quotas, keys, weight = jax.tree_util.tree_unflatten(tree, leaves)
+        out = reduce_rows(rows, mask, quotas, keys, m, settings, colour_weight=weight)
         traced.append(jax.tree_util.tree_structure(out))
         return jax.tree_util.tree_leaves(out)
     return run
@@ -121,15 +121,20 @@ def _load_or_export(path: str, tree, specs: tuple, m: int, settings: SolveSettin
 
 def batch_program(args: Any, m: int, settings: SolveSettings,
                   sharded: bool = False) -> Callable[..., tuple]:
-    """A callable equal to `functools.partial(reduce_rows_jit, m=m, settings=settings)`.
+    """A callable (rows, mask, quotas, keys, colour_weight) equal to `reduce_rows_jit`
+    with `m` and `settings` fixed and the colour weight traced (one program for every
+    weight).
 
     Args:
-      args: an example of the (rows, mask, quotas, keys) the program will be called with
-        (only shapes and dtypes are read).
+      args: an example of the (rows, mask, quotas, keys, colour_weight) the program will
+        be called with (only shapes and dtypes are read).
       m, settings: its static arguments.
       sharded: whether batches are split over devices (then the plain jit is used).
     """
-    plain = functools.partial(reduce_rows_jit, m=m, settings=settings)
+    def plain(rows, mask, quotas, keys, weight):
+        return reduce_rows_jit(rows, mask, quotas, keys, m=m, settings=settings,
+                               colour_weight=weight)
+
     folder = export_dir()
     if folder is None or sharded:
         return plain
@@ -141,8 +146,8 @@ def batch_program(args: Any, m: int, settings: SolveSettings,
     if call is None:
         return plain
 
-    def run(rows, mask, quotas, keys):
-        flat = jax.tree_util.tree_leaves((rows, mask, quotas, keys))
+    def run(rows, mask, quotas, keys, weight):
+        flat = jax.tree_util.tree_leaves((rows, mask, quotas, keys, weight))
         return jax.tree_util.tree_unflatten(out_tree, call(*flat))
 
     return run

@@ -546,12 +546,14 @@ def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
 
 
 def _weight_step(carry, xs, *, ntx: int, tile: int):
-    """Scan step of `contributions_jit`: each chunk slot's weight summed over its pixels."""
+    """Scan step of `contributions_jit`: each chunk slot's weight summed over its pixels,
+    and each chunk's (B, P, 3) blended colour."""
     run_log_t, last_tile = carry
     tiles, params = xs
-    weight, _, _, log_t_in, _, chunk_log = _chunk_weights(
+    weight, prod, keep, log_t_in, _, chunk_log = _chunk_weights(
         run_log_t, last_tile, tiles, params, ntx, tile)
-    return (log_t_in[-1] + chunk_log[-1], tiles[-1]), jnp.sum(weight, axis=-1)
+    color, _ = _blend(weight, prod, keep, params, 3)
+    return (log_t_in[-1] + chunk_log[-1], tiles[-1]), (jnp.sum(weight, axis=-1), color)
 
 
 def _skip_unused(body, empty_out, n_tiles: int):
@@ -707,16 +709,22 @@ def composite(params: Array, bins: Bins, camera: Camera, background: Array,
         raise ValueError(f"unknown backward {config.backward!r}")
     trans = jnp.exp(log_t)
 
-    def to_image(x):  # (n_tiles, P, ...) -> (H, W, ...)
-        x = x.reshape((nty, ntx, tile, tile) + x.shape[2:])
-        x = jnp.swapaxes(x, 1, 2).reshape((nty * tile, ntx * tile) + x.shape[4:])
-        return x[:camera.height, :camera.width]
+    def to_image(x):
+        return _tile_image(x, camera, tile)
 
     bg = jnp.asarray(background, params.dtype).reshape(3)
     image = to_image(color[..., :3] + trans[..., None] * bg)
     alpha = to_image(1.0 - trans)
     depth = to_image(color[..., 3]) if config.return_depth else None
     return RenderOutput(image=image, alpha=alpha, depth=depth)
+
+
+def _tile_image(x: jax.Array, camera: Camera, tile: int) -> jax.Array:
+    """(n_tiles, P, ...) per-tile pixels (row-major tiles, P = tile^2) -> (H, W, ...)."""
+    ntx, nty = tile_grid(camera, tile)
+    x = x.reshape((nty, ntx, tile, tile) + x.shape[2:])
+    x = jnp.swapaxes(x, 1, 2).reshape((nty * tile, ntx * tile) + x.shape[4:])
+    return x[:camera.height, :camera.width]
 
 
 def _features(proj: Projected, config: RenderConfig) -> jax.Array:
@@ -956,16 +964,20 @@ def grow_capacity(capacity: Capacity, needed: Array,
 # --------------------------------------------------------------------------- contributions
 
 def contributions_jit(scene: Scene, camera: Camera, capacity: Capacity,
-                      config: RenderConfig = RenderConfig()) -> tuple[jax.Array, jax.Array]:
-    """Per-Gaussian blending weight summed over one camera's pixels; pure and jittable.
+                      config: RenderConfig = RenderConfig()
+                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per-Gaussian blending weight summed over one camera's pixels, and the image; pure
+    and jittable.
 
     For Gaussian i this is sum over the image's pixels of alpha_i T_i, where alpha_i and
     the transmittance T_i in front of it follow the renderer's rules exactly (0.99 cap,
     1/255 skip, the 1e-4 stop) and pixels where i is skipped or excluded count 0. It is
     the compositor's forward pass (`_chunk_weights`, shared with `composite`) with each
-    chunk slot's weights summed over its pixels and scattered to the Gaussians; no colour
-    is blended and nothing is differentiated (faster to compile and run than taking it
-    as the gradient of a composited scalar feature).
+    chunk slot's weights summed over its pixels and scattered to the Gaussians; nothing is
+    differentiated (faster to compile and run than taking it as the gradient of a
+    composited scalar feature). The same weights blend the colours into the image, which
+    is `render_jit`'s on a black background up to float rounding (a reference image for
+    free).
 
     Args:
       scene: the scene (n Gaussians); no gradients flow to it.
@@ -974,29 +986,35 @@ def contributions_jit(scene: Scene, camera: Camera, capacity: Capacity,
       config: renderer settings (`return_depth` is ignored).
 
     Returns:
-      (weights (n,) float32, dimensionless, in pixels of full coverage; needed (2,) int32 to
-      check against `capacity` as for `render_jit`).
+      (weights (n,) float32, dimensionless, in pixels of full coverage; image (H, W, 3);
+      needed (2,) int32 to check against `capacity` as for `render_jit`).
     """
-    proj = project(scene, camera, config)
+    proj = jax.lax.stop_gradient(project(scene, camera, config))
     bins = bin_tiles(proj, camera, capacity, config)
-    params = jnp.concatenate([proj.uv, proj.conic, proj.opacity[:, None]], axis=1)
+    params = _features(proj, dataclasses.replace(config, return_depth=False))
     K, C = bins.gids.shape
     B = config.chunk_batch
     if params.shape[0] == 0:  # an empty scene: one transparent dummy to gather from
-        params = jnp.zeros((1, 6), params.dtype)
+        params = jnp.zeros((1, 9), params.dtype)
     gathered = params[jnp.maximum(bins.gids, 0)]
     gathered = gathered.at[..., 5].multiply((bins.gids >= 0).astype(params.dtype))
-    n_pix = config.tile_size ** 2
-    ntx, nty = tile_grid(camera, config.tile_size)
-    step = _skip_unused(functools.partial(_weight_step, ntx=ntx, tile=config.tile_size),
-                        lambda carry, xs: (carry, jnp.zeros((B, C), params.dtype)), ntx * nty)
-    carry0 = (jnp.zeros(n_pix, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
-    xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 6))
-    _, per_slot = jax.lax.scan(step, carry0, xs)
+    tile = config.tile_size
+    ntx, nty = tile_grid(camera, tile)
+    n_tiles = ntx * nty
+    step = _skip_unused(functools.partial(_weight_step, ntx=ntx, tile=tile),
+                        lambda carry, xs: (carry, (jnp.zeros((B, C), params.dtype),
+                                                   jnp.zeros((B, tile * tile, 3),
+                                                             params.dtype))), n_tiles)
+    carry0 = (jnp.zeros(tile * tile, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
+    xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 9))
+    _, (per_slot, color) = jax.lax.scan(step, carry0, xs)
     # empty slots (gid -1) go to a dropped extra segment
     gids = jnp.where(bins.gids >= 0, bins.gids, scene.count).reshape(-1)
     weights = jax.ops.segment_sum(per_slot.reshape(-1), gids, scene.count + 1)
-    return jax.lax.stop_gradient(weights[:scene.count]), bins.needed
+    # each chunk's colour already carries the transmittance in front of it: sum per tile
+    color = jax.ops.segment_sum(color.reshape(K, tile * tile, 3), bins.tiles,
+                                n_tiles + 1)[:n_tiles]
+    return weights[:scene.count], _tile_image(color, camera, tile), bins.needed
 
 
 _contributions_jit = jax.jit(contributions_jit, static_argnames=("capacity", "config"))
@@ -1005,7 +1023,8 @@ _contributions_jit = jax.jit(contributions_jit, static_argnames=("capacity", "co
 def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
                   config: RenderConfig = RenderConfig(), capacity: Capacity | None = None,
                   max_retries: int = 3,
-                  progress: Callable[[int, int], None] | None = None) -> jax.Array:
+                  progress: Callable[[int, int], None] | None = None,
+                  return_images: bool = False) -> jax.Array | tuple[jax.Array, list]:
     """Sum of every Gaussian's blending weight alpha_i T_i over all pixels of all cameras.
 
     A host-level function (capacities are chosen and grown on the host, never truncated);
@@ -1020,24 +1039,33 @@ def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
       capacity: buffer sizes to start from (None: `estimate_capacity` over the cameras).
       max_retries: grown capacities to try per camera before raising `CapacityError`.
       progress: optional callback(cameras_done, cameras_total) after each camera.
+      return_images: also return each camera's (H, W, 3) image (black background, as
+        `render` draws it up to float rounding; the pass computes them anyway).
 
     Returns:
-      (n,) float32 summed weights (units: pixels).
+      (n,) float32 summed weights (units: pixels); with `return_images`, (those weights,
+      the list of images).
     """
     cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
-    total = jnp.zeros(scene.count, jnp.float32)
+    total, images = jnp.zeros(scene.count, jnp.float32), []
     if not cams:
-        return total
+        return (total, images) if return_images else total
     if capacity is None:
         capacity = estimate_capacity(scene, cams, config)
+
+    def call(cap, cam):
+        weights, image, needed = _contributions_jit(scene, cam, cap, config)
+        return (weights, image), needed
+
     for done, cam in enumerate(cams, 1):
-        weights, capacity = _run_growing(
-            lambda cap, cam=cam: _contributions_jit(scene, cam, cap, config), capacity, config,
-            max_retries)
+        (weights, image), capacity = _run_growing(lambda cap, cam=cam: call(cap, cam),
+                                                  capacity, config, max_retries)
         total = total + weights
+        if return_images:
+            images.append(image)
         if progress is not None:
             progress(done, len(cams))
-    return total
+    return (total, images) if return_images else total
 
 
 # --------------------------------------------------------------------------- frozen geometry

@@ -59,14 +59,21 @@ def orbit_contributions(scene: Scene, views: int, size: int,
 
 
 def camera_contributions(scene: Scene, cameras: Sequence[Camera], size: int,
-                         progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+                         progress: Callable[[int, int], None] | None = None,
+                         return_images: bool = False
+                         ) -> np.ndarray | tuple[np.ndarray, list[np.ndarray]]:
     """(n,) float64 contribution of every Gaussian over `cameras`, each shrunk (same field
-    of view) so that its longer side is at most `size` px.
+    of view) so that its longer side is at most `size` px; with `return_images`, also the
+    pass's (H, W, 3) float64 renders (black background), one per shrunk camera.
 
     With the scene's own cameras (an inside-out capture: a room seen from within) this is
     the pass to use; an orbit from outside would see only the outside of the walls."""
     shrunk = pass_cameras(scene, 0, size, cameras)
-    return np.asarray(splat.contributions(scene, shrunk, progress=progress), np.float64)
+    hits, images = splat.contributions(scene, shrunk, progress=progress, return_images=True)
+    hits = np.asarray(hits, np.float64)
+    if not return_images:
+        return hits
+    return hits, [np.asarray(image, np.float64) for image in images]
 
 
 def _at_most(camera: Camera, size: int) -> Camera:
@@ -78,30 +85,17 @@ def _at_most(camera: Camera, size: int) -> Camera:
 
 
 def rig_psnr(scene: Scene, cameras: Sequence[Camera], references: Sequence[np.ndarray]) -> float:
-    """Mean over `cameras` of the PSNR (dB, black background) of `scene`'s renders against
-    `references` (e.g. `render_references` of the full scene); how `ReduceConfig.
-    colour_choice` ranks its candidates."""
+    """Mean over `cameras` (each at most as large as the references) of the PSNR (dB,
+    black background) of `scene`'s renders against `references` (e.g. the full scene's
+    images from `camera_contributions`, rendered the same way); how
+    `ReduceConfig.colour_choice` ranks its candidates."""
+    size = max(max(cam.width, cam.height) for cam in cameras)
+    _, images = camera_contributions(scene, cameras, size, return_images=True)
     scores = []
-    for image, ref in zip(render_references(scene, cameras), references):
+    for image, ref in zip(images, references):
         mse = max(float(np.mean((image - ref) ** 2)), 1e-12)
         scores.append(10.0 * np.log10(1.0 / mse))
     return float(np.mean(scores))
-
-
-def render_references(scene: Scene, cameras: Sequence[Camera]) -> list[np.ndarray]:
-    """(H, W, 3) float64 renders of `scene` (black background), one per camera; the
-    cameras of one size share one capacity (one compiled renderer per size)."""
-    capacity = {}
-    for cam in cameras:
-        capacity.setdefault((cam.width, cam.height), []).append(cam)
-    capacity = {size: splat.estimate_capacity(scene, cams) for size, cams in capacity.items()}
-    images = []
-    for cam in cameras:
-        out, used = splat.render_with_capacity(scene, cam,
-                                               capacity=capacity[(cam.width, cam.height)])
-        capacity[(cam.width, cam.height)] = used  # a grown capacity serves the rest
-        images.append(np.asarray(out.image, np.float64))
-    return images
 
 
 def pass_cameras(scene: Scene, views: int, size: int,

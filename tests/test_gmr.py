@@ -426,3 +426,33 @@ def test_colour_weight_zero_ignores_colours_and_is_checked():
                          dataclasses.replace(config, colour_weight=1.0))
     with pytest.raises(ValueError, match="colour_weight"):
         gmr.GMRConfig(colour_weight=-1.0)
+
+
+def test_traced_colour_weight_equals_the_static_one_and_zero_adds_nothing():
+    """`block_frame`'s traced weight: one program for every weight; at weight 0 the
+    switched-on term changes no assignment, component or objective of the plain loop."""
+    means, covs, w = real_block(900)
+    valid = jnp.ones(len(means), bool)
+    colours = jax.random.uniform(jax.random.PRNGKey(2), (len(means), 3)) - 0.5
+    init = gmr.random_init(jax.random.PRNGKey(1), valid, 15)
+    on = gmr.GMRConfig(covariance_update="moment", frobenius_unit=4.0, colour_weight=1.0)
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def solve(weight, config=on):
+        frame = gmr.block_frame(means, covs, w, valid, 15, 15, config, colours, weight)
+        state = gmr.start_state(frame, init, config)
+        return gmr.finish(frame, gmr.iterate(frame, state, config), config)
+
+    for weight in (0.5, 2.0):
+        static = dataclasses.replace(on, colour_weight=weight)
+        want = gmr.reduce_block(means, covs, w, valid, 15, init, static, colours)
+        got = solve(jnp.float32(weight))
+        np.testing.assert_array_equal(np.asarray(got.assignment), np.asarray(want.assignment))
+        np.testing.assert_allclose(np.asarray(got.means), np.asarray(want.means), rtol=1e-6)
+    zero = solve(jnp.float32(0.0))
+    assert solve._cache_size() == 1
+    # compiled alike (eager and jitted float32 differ in the last bit), the term off
+    plain = solve(None, dataclasses.replace(on, colour_weight=0.0))
+    for field in ("assignment", "means", "covs", "weights", "objective", "iterations"):
+        np.testing.assert_array_equal(np.asarray(getattr(zero, field)),
+                                      np.asarray(getattr(plain, field)))

@@ -70,7 +70,7 @@ def test_exported_program_gives_the_plain_jits_gaussians_and_is_reused(small, fo
 def _batch_args(small):
     """Arguments of a 4-block batch of 32 slots (shapes only matter)."""
     return (take(small, np.arange(128)), np.ones((4, 32), bool), np.full(4, 8, np.int32),
-            np.zeros((4, 2), np.uint32))
+            np.zeros((4, 2), np.uint32), np.float32(0.0))
 
 
 def test_a_broken_file_is_exported_again(small, folder):

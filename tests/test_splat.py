@@ -491,13 +491,20 @@ def test_analytic_backward_matches_autodiff_on_real_scene():
 CONTRIB_N, CONTRIB_W = 200, 32
 
 
-@pytest.mark.parametrize("name,path", [("biker", BIKER), ("donut", DONUT)])
+@pytest.mark.parametrize("name,path", [("biker", BIKER), ("donut", DONUT), ("sh3", SH3)])
 def test_contributions_match_brute_force_reference(name, path):
     scene = subsample(load_ply_scene(path), CONTRIB_N, seed=3)
     cams = list(orbit_cameras(scene, 2, CONTRIB_W, CONTRIB_W, seed=4))
     ref = sum(reference_contributions(scene, cam) for cam in cams)
-    got = np.asarray(splat.contributions(scene, cams))
+    got, images = splat.contributions(scene, cams, return_images=True)
+    got = np.asarray(got)
     assert got.shape == (CONTRIB_N,) and got.dtype == np.float32
+    # the pass's images are the renderer's, on a black background (SH-3: view dependent)
+    for cam, image in zip(cams, images):
+        want, _ = reference_render(scene, cam, np.zeros(3))
+        assert image.shape == (CONTRIB_W, CONTRIB_W, 3) and float(np.mean(want)) > 0.01
+        np.testing.assert_allclose(np.asarray(image), want, atol=2e-4)
+    np.testing.assert_array_equal(np.asarray(splat.contributions(scene, cams)), got)
     assert np.count_nonzero(ref) > CONTRIB_N // 2  # most of the subset is seen
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=2e-5)
     # Summed over the Gaussians: each pixel's accumulated opacity 1 - T.

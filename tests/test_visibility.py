@@ -171,17 +171,26 @@ def test_given_cameras_are_shrunk_to_the_pass_size():
                                np.asarray(splat.contributions(scene, [small])), rtol=1e-6)
 
 
-def test_colour_choice_keeps_the_weight_that_renders_closest(sh3):
-    """The default solves once per `colour_choice` weight and keeps the reduction with the
-    best mean PSNR against the full scene on the pruning pass's cameras."""
-    from ghap_jax import splat
+def test_colour_choice_keeps_the_weight_that_renders_closest(sh3, monkeypatch):
+    """The default solves once per `colour_choice` weight, with one batch program (the
+    weight traced), and keeps the reduction with the best mean PSNR against the full
+    scene on the pruning pass's cameras."""
+    from ghap_jax import driver, programs, splat
 
     config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64)
     assert len(config.colour_choice) == 2
     count = 900
-    seen = []
-    ours, info = gj.reduce(sh3, count=count, config=config,
-                           progress=lambda done, total: seen.append((done, total)))
+    seen, built = [], []
+
+    def recording(args, m, settings, **kwargs):
+        built.append(programs.program_key(args, m, settings))
+        return programs.batch_program(args, m, settings, **kwargs)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(driver, "batch_program", recording)
+        ours, info = gj.reduce(sh3, count=count, config=config,
+                               progress=lambda done, total: seen.append((done, total)))
+    assert len(built) == 2 and built[0] == built[1]  # both weights, one program
     cams = visibility.pass_cameras(sh3, 4, 64)
     full = [np.asarray(splat.render(sh3, c).image, np.float64) for c in cams]
     scores, scenes = {}, {}
