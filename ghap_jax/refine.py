@@ -526,6 +526,18 @@ def group_capacities(scene: Scene, groups: "ViewGroups",
     return size_capacities(scene, [c for g in _as_groups(groups) for c in g.cameras], config)
 
 
+def canvas_capacities(capacities: Capacities) -> dict[int, splat.Capacity]:
+    """{canvas side (`splat.canvas_side`): the largest capacity of the image sizes of
+    `capacities` that render on it}: the one shape of that canvas's compiled renderer."""
+    out: dict[int, splat.Capacity] = {}
+    for (w, h), cap in capacities.items():
+        side = splat.canvas_side(w, h)
+        prev = out.get(side, cap)
+        out[side] = splat.Capacity(max(prev.intersections, cap.intersections),
+                                   max(prev.chunks, cap.chunks))
+    return out
+
+
 def render_workers() -> int:
     """Renders run at once by `render_all`: the usable cores, at most `MAX_RENDER_WORKERS`.
 
@@ -564,8 +576,12 @@ def render_groups(scene: Scene, groups: Sequence[Sequence[Camera]], *,
                   ) -> list[tuple[np.ndarray, np.ndarray]]:
     """`render_all` of several groups of same-size cameras, every view in one pool.
 
-    One thread renders the first view of each image size in turn (compiling its program
-    once) while `workers` threads render the other views of the sizes already compiled
+    Every image size renders on the square canvas of `splat.canvas_side` with the largest
+    capacity of the sizes sharing it (`canvas_capacities`), so sizes up to 512 px share one
+    compiled renderer (a cold start compiled one per size before, about 5 s each on
+    the 2-core CPU); the images are those of a render at each camera's own size.
+    One thread renders the first view of each canvas in turn (compiling its program
+    once) while `workers` threads render the other views of the canvases already compiled
     (`workers` 1: one view at a time, no threads). `progress(views done)` is called after
     each view (from the rendering threads, one call at a time).
 
@@ -579,31 +595,33 @@ def render_groups(scene: Scene, groups: Sequence[Sequence[Camera]], *,
         if current.get(size) is None:
             current[size] = splat.estimate_capacity(
                 scene, [c for h in groups for c in h if (c.width, c.height) == size], config)
+    shared = canvas_capacities(current)
     lock, done = threading.Lock(), [0]
 
     def one(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
-        size = (cam.width, cam.height)
+        side = splat.canvas_side(cam.width, cam.height)
         with lock:
-            start = current[size]
+            start = shared[side]
         out, used = splat.render_with_capacity(scene, cam, background=background,
-                                               config=config, capacity=start)
+                                               config=config, capacity=start, canvas=side)
         image, alpha = np.asarray(out.image, np.float32), np.asarray(out.alpha, np.float32)
         with lock:  # a grown capacity serves the views that start after it
-            if used.intersections * used.chunks > current[size].intersections * \
-                    current[size].chunks:
-                current[size] = used
+            if used.intersections * used.chunks > shared[side].intersections * \
+                    shared[side].chunks:
+                shared[side] = used
+                current.update({s: used for s in current if splat.canvas_side(*s) == side})
             done[0] += 1
             if progress is not None:
                 progress(done[0])
         return image, alpha
 
     jobs = [cam for g in groups for cam in g]
-    firsts: dict[tuple[int, int], int] = {}
+    firsts: dict[int, int] = {}  # canvas side -> the first job rendered on it
     for j, cam in enumerate(jobs):
-        firsts.setdefault((cam.width, cam.height), j)
-    sizes = list(firsts)  # the others render size by size, in the order their firsts compile
+        firsts.setdefault(splat.canvas_side(cam.width, cam.height), j)
+    sides = list(firsts)  # the others render canvas by canvas, as their firsts compile
     rest = sorted((j for j in range(len(jobs)) if j not in firsts.values()),
-                  key=lambda j: sizes.index((jobs[j].width, jobs[j].height)))
+                  key=lambda j: sides.index(splat.canvas_side(jobs[j].width, jobs[j].height)))
     n_workers = min(workers or render_workers(), len(rest))
     if n_workers <= 1:
         out = {j: one(jobs[j]) for j in [*firsts.values(), *rest]}
@@ -612,14 +630,14 @@ def render_groups(scene: Scene, groups: Sequence[Sequence[Camera]], *,
         compiler = concurrent.futures.ThreadPoolExecutor(1)
         pool = concurrent.futures.ThreadPoolExecutor(n_workers)
         try:
-            first = {size: compiler.submit(one, jobs[j]) for size, j in firsts.items()}
+            first = {side: compiler.submit(one, jobs[j]) for side, j in firsts.items()}
 
             def after_first(j: int) -> tuple[np.ndarray, np.ndarray]:
-                first[(jobs[j].width, jobs[j].height)].result()  # re-raises its error
+                first[splat.canvas_side(jobs[j].width, jobs[j].height)].result()  # its error
                 return one(jobs[j])
 
             pending = [pool.submit(after_first, j) for j in rest]
-            out = {j: first[size].result() for size, j in firsts.items()}
+            out = {j: first[side].result() for side, j in firsts.items()}
             out.update((j, f.result()) for j, f in zip(rest, pending))
         finally:  # on Ctrl-C or an error, views not started yet are dropped at once
             compiler.shutdown(wait=True, cancel_futures=True)
@@ -644,11 +662,15 @@ def compile_scoring(scene: Scene, cameras: Sequence[Camera], capacities: Capacit
     firsts: dict[tuple[int, int], Camera] = {}
     for cam in cameras:
         firsts.setdefault((cam.width, cam.height), cam)
+    shared, compiled = canvas_capacities(capacities), set()
     for (w, h), cam in firsts.items():
         if stop is not None and stop():
             return
-        splat.compile_render(scene, cam, capacities[(w, h)], background=background,
-                             config=config)
+        side = splat.canvas_side(w, h)
+        if side not in compiled:
+            splat.compile_render(scene, cam, shared[side], background=background,
+                                 config=config, canvas=side)
+            compiled.add(side)
         rgb = jax.ShapeDtypeStruct((h, w, 3), jnp.float32)
         _image_scores.lower(rgb, rgb, jax.ShapeDtypeStruct((h, w), jnp.float32)).compile()
         if with_lpips:

@@ -350,7 +350,8 @@ def count_needed(proj: Projected, camera: Camera, config: RenderConfig = RenderC
 
 
 def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
-              config: RenderConfig = RenderConfig()) -> Bins:
+              config: RenderConfig = RenderConfig(),
+              size: tuple[Array, Array] | None = None) -> Bins:
     """Sort (Gaussian, tile) intersections by tile then depth and cut them into chunks.
 
     Args:
@@ -358,6 +359,8 @@ def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
       camera: the camera (for the tile grid).
       capacity: static buffer sizes.
       config: renderer settings (chunk size).
+      size: the image's traced (width, height) when the camera's static size is a larger
+        canvas: tiles beyond the image get no footprint (see `count_needed`).
 
     Returns:
       `Bins`; when `needed` exceeds `capacity` the chunks are incomplete and the caller must
@@ -372,7 +375,8 @@ def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
     if n == 0:  # an empty scene: no chunks
         return Bins(gids=jnp.full((K, C), -1, jnp.int32), tiles=jnp.full((K,), n_tiles, jnp.int32),
                     needed=jnp.zeros(2, jnp.int32))
-    x0, x1, y0, y1, count = _tile_rects(uv, proj.extent, proj.valid, camera.width, camera.height,
+    width, height = (camera.width, camera.height) if size is None else size
+    x0, x1, y0, y1, count = _tile_rects(uv, proj.extent, proj.valid, width, height,
                                         config.tile_size)
     key = jnp.where(count > 0, depth, jnp.inf)
     order = jnp.argsort(key, stable=True)
@@ -812,7 +816,8 @@ def check_capacity(needed: Array, capacity: Capacity) -> None:
 # --------------------------------------------------------------------------- entry points
 
 def render_jit(scene: Scene, camera: Camera, background: Array, capacity: Capacity,
-               config: RenderConfig = RenderConfig()) -> tuple[RenderOutput, jax.Array]:
+               config: RenderConfig = RenderConfig(),
+               size: Array | None = None) -> tuple[RenderOutput, jax.Array]:
     """Render with fixed capacities; pure and jittable (capacity, config static).
 
     Differentiable w.r.t. every scene parameter (the tile assignment itself is piecewise
@@ -825,12 +830,17 @@ def render_jit(scene: Scene, camera: Camera, background: Array, capacity: Capaci
       background: (3,) background colour.
       capacity: static buffer sizes.
       config: renderer settings.
+      size: (2,) int32 traced (width, height) of the image, when the camera's static size
+        is only a canvas at least as large: the image is then the canvas's top-left
+        (height, width) corner (the rest is to be cut off), and one compiled program
+        serves every image size that fits the canvas.
 
     Returns:
       (RenderOutput, needed (2,) int32).
     """
-    proj = project(scene, camera, config)
-    bins = bin_tiles(proj, camera, capacity, config)
+    wh = None if size is None else (size[0], size[1])
+    proj = project(scene, camera, config, wh)
+    bins = bin_tiles(proj, camera, capacity, config, wh)
     return composite(_features(proj, config), bins, camera, background, config), bins.needed
 
 
@@ -917,23 +927,55 @@ def render(scene: Scene, camera: Camera, *, background: Array = (0.0, 0.0, 0.0),
 
 def render_with_capacity(scene: Scene, camera: Camera, *, background: Array = (0.0, 0.0, 0.0),
                          config: RenderConfig = RenderConfig(), capacity: Capacity | None = None,
-                         max_retries: int = 3) -> tuple[RenderOutput, Capacity]:
-    """`render` that also returns the capacity it used (pass it to the next call)."""
+                         max_retries: int = 3,
+                         canvas: int | None = None) -> tuple[RenderOutput, Capacity]:
+    """`render` that also returns the capacity it used (pass it to the next call).
+
+    `canvas` (a side >= the camera's width and height, e.g. `canvas_side`): render on that
+    square canvas with the image size traced, so every camera up to it shares one compiled
+    program (the same image as at its own size)."""
     if capacity is None:
         capacity = estimate_capacity(scene, camera, config)
     bg = jnp.asarray(background, jnp.float32)
-    return _run_growing(lambda cap: _render_jit(scene, camera, bg, cap, config), capacity,
-                        config, max_retries)
+    if canvas is None:
+        return _run_growing(lambda cap: _render_jit(scene, camera, bg, cap, config),
+                            capacity, config, max_retries)
+    wide, size = _on_canvas(camera, canvas)
+    out, capacity = _run_growing(lambda cap: _render_jit(scene, wide, bg, cap, config, size),
+                                 capacity, config, max_retries)
+    h, w = camera.height, camera.width
+    return RenderOutput(*(None if x is None else x[:h, :w] for x in out)), capacity
+
+
+def canvas_side(width: int, height: int) -> int:
+    """The square canvas side `render_with_capacity` can share between image sizes: the
+    larger side rounded up to `CANVAS_STEP`."""
+    return _round_up(max(width, height), CANVAS_STEP)
+
+
+def _on_canvas(camera: Camera, side: int) -> tuple:
+    """(the camera widened to a side^2 canvas, its own (2,) size) for `_render_jit`'s
+    (camera, ..., size) arguments; the canvas must hold the image."""
+    if side < max(camera.width, camera.height):
+        raise ValueError(f"a {side} px canvas cannot hold a {camera.width}x{camera.height} "
+                         "image")
+    return camera.replace(width=side, height=side), jnp.asarray([camera.width, camera.height],
+                                                                jnp.int32)
 
 
 def compile_render(scene: Scene, camera: Camera, capacity: Capacity, *,
                    background: Array = (0.0, 0.0, 0.0),
-                   config: RenderConfig = RenderConfig()) -> None:
+                   config: RenderConfig = RenderConfig(), canvas: int | None = None) -> None:
     """Compile ahead of time the program `render_with_capacity` runs for scenes shaped like
-    `scene`, cameras of `camera`'s size and `capacity` (JAX keeps it, so that render starts
-    at once). Thread-safe: callers overlap compiling with rendering other sizes."""
-    _render_jit.lower(scene, camera, jnp.asarray(background, jnp.float32), capacity,
-                      config).compile()
+    `scene`, cameras of `camera`'s size (or any size on `canvas`) and `capacity` (JAX keeps
+    it, so that render starts at once). Thread-safe: callers overlap compiling with
+    rendering other sizes."""
+    bg = jnp.asarray(background, jnp.float32)
+    if canvas is None:
+        _render_jit.lower(scene, camera, bg, capacity, config).compile()
+    else:
+        wide, size = _on_canvas(camera, canvas)
+        _render_jit.lower(scene, wide, bg, capacity, config, size).compile()
 
 
 def _run_growing(call: Any, capacity: Capacity, config: RenderConfig,

@@ -105,3 +105,29 @@ def test_cli_image_commands_skip_frames_without_an_image(tmp_path, capsys, comma
     views = (report["views"] if command == "eval"
              else report["train_views"] + report["heldout_views"])
     assert views == 8  # every frame with an image, none of the two without
+
+
+def test_compact_images_prunes_with_the_photographs_cameras(tmp_path, monkeypatch, capsys):
+    # an inside-out capture would lose its contents to an orbit seen from outside, so the
+    # pruning pass of `compact --images` runs on the photographs' own cameras
+    from ghap_jax import visibility
+    from ghap_jax.cameras import load_cameras
+
+    capture, scene, out = tmp_path / "capture", tmp_path / "scene.ply", tmp_path / "out.ply"
+    _capture(capture, 10, set(range(10)))
+    _tiny_scene(scene)
+    seen = []
+    real = visibility.pass_cameras
+
+    def recording(scene, views, size, cameras=None):
+        seen.append(cameras)
+        return real(scene, views, size, cameras)
+
+    monkeypatch.setattr(visibility, "pass_cameras", recording)
+    argv = ["compact", scene, out, "--count", "4", "--steps", "1", "--images", capture]
+    assert cli.main([str(a) for a in argv]) == 0
+    want = load_cameras(capture).cameras
+    assert seen and seen[0] is not None and len(seen[0]) == len(want) == 10
+    for got, cam in zip(seen[0], want):
+        np.testing.assert_array_equal(np.asarray(got.R), np.asarray(cam.R))
+        assert (got.width, got.height) == (cam.width, cam.height)

@@ -248,6 +248,33 @@ def test_odd_image_size_and_principal_point():
     assert psnr(out.image, ref) > 60 and psnr(out.alpha, ref_alpha) > 60
 
 
+def test_a_canvas_renders_every_size_with_one_program(real_cases):
+    """Images of any size rendered on one canvas (the size traced) are those rendered at
+    their own size, bit for bit (odd sizes and off-centre principal points included), and
+    the sizes share one compiled program."""
+    cases, _ = real_cases
+    scene = cases["sh3"][0]
+    cams = [c.replace(width=w, height=h, cx=c.cx * w / c.width + 1.5, cy=c.cy * h / c.height)
+            for c in cases["sh3"][2] for w, h in ((40, 24), (27, 19), (64, 64))]
+    cap = splat.estimate_capacity(scene, cams)
+    splat.render_with_capacity(scene, cams[0], capacity=cap, canvas=64, background=BG)
+    before = splat._render_jit._cache_size()
+    for cam in cams:
+        got, used = splat.render_with_capacity(scene, cam, capacity=cap, canvas=64,
+                                               background=BG)
+        want = splat.render(scene, cam, background=BG, capacity=cap)
+        assert used == cap and got.image.shape == (cam.height, cam.width, 3)
+        np.testing.assert_array_equal(np.asarray(got.image), np.asarray(want.image))
+        np.testing.assert_array_equal(np.asarray(got.alpha), np.asarray(want.alpha))
+        assert float(np.mean(np.asarray(want.alpha))) > 0.05  # the scene is in view
+    # the canvas program is the one compiled above; each own size compiled its own
+    assert splat._render_jit._cache_size() - before == 3
+    with pytest.raises(ValueError, match="canvas"):
+        splat.render_with_capacity(scene, cams[-1], capacity=cap, canvas=32)
+    assert splat.canvas_side(27, 19) == splat.canvas_side(512, 100) == 512
+    assert splat.canvas_side(513, 10) == 1024
+
+
 @pytest.mark.parametrize("config", [
     splat.RenderConfig(tile_size=16, chunk_size=32, chunk_batch=8),
     splat.RenderConfig(footprint="max", chunk_size=16),

@@ -141,6 +141,14 @@ class PendingTargets(NamedTuple):
     wait: Callable
 
 
+def photograph_cameras(dataset: str) -> tuple:
+    """The training cameras of a photograph dataset (`--images`), read without its images."""
+    from ghap_jax.cameras import load_cameras
+    from ghap_jax.refine import split_dataset
+
+    return tuple(load_cameras(split_dataset(dataset)[0]).cameras)
+
+
 @contextlib.contextmanager
 def targets_ahead(args: argparse.Namespace, teacher) -> Iterator[PendingTargets]:
     """Start the teacher's renders on a thread now; yield `PendingTargets`, whose

@@ -50,9 +50,10 @@ def run(args: argparse.Namespace) -> int:
     scene = read_scene(str(inp), args.on_invalid)
     args.views = None if args.images else args.teacher_views
     with _views.targets_ahead(args, scene) as pending:  # renders while reducing
-        # with the scene's cameras, pruning sees what the teacher trains on (no orbit:
-        # from outside, an inside-out capture's contents are hidden)
-        cameras = pending.rigs.train.cameras if args.cameras else None
+        # with the scene's cameras (or the photographs'), pruning sees what the refinement
+        # trains on (no orbit: from outside, an inside-out capture's contents are hidden)
+        cameras = (_views.photograph_cameras(args.images) if args.images
+                   else pending.rigs.train.cameras if args.cameras else None)
         reduced, info = reduce_scene(args, scene, inp, config, prune_cameras=cameras)
         t_reduce = time.perf_counter() - t0
         t1 = time.perf_counter()
