@@ -42,14 +42,15 @@ def test_reduce_weight_and_opacity_options(tmp_path, capsys):
     from ghap_jax import ReduceConfig, reduce
 
     out = tmp_path / "ink.ply"
+    # (no pruning pass: its subject is the options, not the pass; see test_visibility)
     assert run("reduce", SH3, out, "--count", 700, "--weight", "ink", "--opacity", "ink",
-               "--frobenius-unit", 2, "--json") == 0
+               "--frobenius-unit", 2, "--prune", 0, "--json") == 0
     report = json.loads(capsys.readouterr().out)
     assert (report["weight"], report["opacity"], report["colour"]) == ("ink", "ink", "blend")
     assert report["frobenius_unit"] == 2.0
     default = ReduceConfig()
-    config = dataclasses.replace(default, weight="ink", opacity="ink", gmr=dataclasses.replace(
-        default.gmr, frobenius_unit=2.0))
+    config = dataclasses.replace(default, weight="ink", opacity="ink", prune=0.0,
+                                 gmr=dataclasses.replace(default.gmr, frobenius_unit=2.0))
     expected, _ = reduce(read_scene(SH3), count=700, config=config)
     got = read_scene(out)
     np.testing.assert_allclose(got.means, expected.means, rtol=1e-6, atol=1e-6)
@@ -72,7 +73,8 @@ def test_reduce_prune_option(tmp_path, capsys):
 
 
 def test_reduce_human_output(tmp_path, capsys):
-    assert run("reduce", SH3, tmp_path / "o.ply", "--count", 500, "--block-size", 64) == 0
+    assert run("reduce", SH3, tmp_path / "o.ply", "--count", 500, "--block-size", 64,
+               "--prune", 0) == 0
     assert "9,080 -> 500 Gaussians" in capsys.readouterr().out
 
 
@@ -188,7 +190,7 @@ def test_never_overwrites_input_or_existing_output(tmp_path, capsys):
     existing.write_bytes(b"precious")
     assert run("reduce", src, existing, "--ratio", 0.5) == 2
     assert existing.read_bytes() == b"precious"
-    assert run("reduce", src, existing, "--ratio", 0.5, "--force") == 0
+    assert run("reduce", src, existing, "--ratio", 0.5, "--force", "--prune", 0) == 0
     assert read_scene(existing).count == 4540
 
 
@@ -204,7 +206,8 @@ def test_interrupt_leaves_no_output(tmp_path, monkeypatch, capsys):
 
 def test_console_script_runs_as_a_process(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "ghap_jax.cli", "reduce", str(SH3),
-                           str(tmp_path / "o.ply"), "--ratio", "0.05", "--json"],
+                           str(tmp_path / "o.ply"), "--ratio", "0.05", "--prune", "0",
+                           "--json"],
                           capture_output=True, text=True, timeout=300,
                           env={"GHAP_JAX_CACHE": str(tmp_path / "cache"), "PATH": "/usr/bin"})
     assert proc.returncode == 0, proc.stderr
