@@ -502,15 +502,16 @@ def teacher_rigs_views(teacher: Scene, rigs: Sequence[CameraSet], *,
     return views
 
 
-Capacities = dict  # (width, height) -> splat.Capacity: one compiled renderer per image size
+Capacities = dict  # (width, height) -> splat.Capacity (renders: merged per canvas)
 
 
 def size_capacities(scene: Scene, cameras: Sequence[Camera],
                     config: splat.RenderConfig = splat.RenderConfig()) -> Capacities:
     """{(width, height): the capacity that fits `scene` in every camera of that size}.
 
-    Rigs rendered with one shared capacity per size compile one renderer per size, instead
-    of one per rig and size (the capacity is a static shape)."""
+    Rigs rendered with one shared capacity per size compile one renderer per size (training
+    steps) or per canvas (`render_groups`, `canvas_capacities`), instead of one per rig and
+    size (the capacity is a static shape)."""
     cameras = list(cameras)
     # one count program for every size (the sizes are traced), then one capacity per size
     needed = splat.needed_counts(scene, cameras, config)
@@ -1055,7 +1056,7 @@ def refine_views(scene: Scene, train: ViewGroups, config: RefineConfig = RefineC
 
     eval_steps, eval_psnr, val_psnr = [], [], []
     best = {"psnr": -math.inf, "params": params, "step": 0}
-    # one renderer per scoring size for the whole run (opacities change: it may grow once)
+    # one renderer per scoring canvas for the whole run (opacities change: it may grow once)
     score_caps = score_capacities if score_capacities is not None else group_capacities(
         scene, valid_g + heldout_g)
 

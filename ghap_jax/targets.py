@@ -128,7 +128,7 @@ def teacher_targets(teacher: Scene, config: TargetConfig = TargetConfig(), *,
     """
     train, same, val, cross = prebuilt or target_rigs(teacher, config, cameras=cameras)
     rendered = [same, *cross.values()] + ([] if scoring_only else [train, val])
-    shared: Capacities = size_capacities(  # one renderer per image size for every rig
+    shared: Capacities = size_capacities(  # one renderer per canvas for every rig
         teacher, [c for rig in rendered for c in rig.cameras])
     total = sum(len(rig) for rig in rendered)
     if progress is not None:

@@ -280,7 +280,7 @@ def refine_stage(scene, targets, args, config) -> tuple:
     lp = lpips_available()
     steps = config.steps
     first = targets.train[0].cameras[0]
-    # before and after share one renderer per scoring size (same Gaussian count)
+    # before and after share one renderer per scoring canvas (same Gaussian count)
     caps = getattr(args, "scoring_capacities", None) or scoring_capacities(scene, targets)
     with progress_bar("view", "scoring the reduced scene") as bar:
         before = score_families(scene, targets, background=args.background, with_lpips=lp,
