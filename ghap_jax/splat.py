@@ -28,8 +28,11 @@ Entry points: `render` (Python-level; chooses and grows capacities), `render_jit
 jittable, returns the needed capacities for the caller to check), and for fine-tuning with
 frozen geometry `prepare` + `render_prepared` (projection and binning done once per camera;
 the jitted step only recomputes colours and opacities, with fixed shapes, so it never
-recompiles). `contributions` / `contributions_jit` sum each Gaussian's blending weight
-alpha T over the pixels of many cameras (pruning scores such as LightGaussian's).
+recompiles). `render_with_capacity(canvas=)` draws a camera on a larger square canvas with
+its image size traced (`render_jit(size=)`), so one compiled program serves every size up to
+the canvas with the same image. `contributions` / `contributions_jit` sum each Gaussian's
+blending weight alpha T over the pixels of many cameras (pruning scores such as
+LightGaussian's) and return the images they blend on the way.
 For training, `render_screen_jit` also exposes the screen-space mean gradient (through a
 shift of the screen means), visibility and screen radii; `grow_capacity` enlarges a
 capacity that overflowed.
