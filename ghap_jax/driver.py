@@ -282,7 +282,7 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
     Returns:
       (the source to reduce, Gaussians dropped, the progress callback for the blocks,
       offset by the pass's views so one bar covers both, and the pass's (cameras, the
-      whole scene's images on them) when it ran, else None).
+      whole scene's images on them, None without a colour choice) when it ran, else None).
     """
     n = source.count
     if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
@@ -291,8 +291,10 @@ def prune(source: Source, count: int, config: ReduceConfig, progress: Progress |
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
     cams = visibility.pass_cameras(scene, config.prune_views, config.prune_size, cameras)
     views = len(cams)
-    hits, images = visibility.camera_contributions(scene, cams, config.prune_size,
-                                                   progress=progress, return_images=True)
+    choosing = len(config.colour_choice) > 1  # the choice's references: the pass's images
+    got = visibility.camera_contributions(scene, cams, config.prune_size, progress=progress,
+                                          return_images=choosing)
+    hits, images = got if choosing else (got, None)
     drop = visibility.droppable(hits, config.prune, keep_at_least=count)
     seconds["prune"] = time.perf_counter() - t
     if progress is not None:

@@ -552,14 +552,15 @@ def _composite_step(carry, xs, *, ntx: int, n_feat: int, tile: int):
     return new_carry, (color, log_t_kept)
 
 
-def _weight_step(carry, xs, *, ntx: int, tile: int):
+def _weight_step(carry, xs, *, ntx: int, tile: int, n_feat: int):
     """Scan step of `contributions_jit`: each chunk slot's weight summed over its pixels,
-    and each chunk's (B, P, 3) blended colour."""
+    and each chunk's (B, P, n_feat) blended colour (n_feat 0: none)."""
     run_log_t, last_tile = carry
     tiles, params = xs
     weight, prod, keep, log_t_in, _, chunk_log = _chunk_weights(
         run_log_t, last_tile, tiles, params, ntx, tile)
-    color, _ = _blend(weight, prod, keep, params, 3)
+    color = _blend(weight, prod, keep, params, n_feat)[0] if n_feat else \
+        jnp.zeros(weight.shape[:1] + weight.shape[2:] + (0,), weight.dtype)
     return (log_t_in[-1] + chunk_log[-1], tiles[-1]), (jnp.sum(weight, axis=-1), color)
 
 
@@ -1009,8 +1010,8 @@ def grow_capacity(capacity: Capacity, needed: Array,
 # --------------------------------------------------------------------------- contributions
 
 def contributions_jit(scene: Scene, camera: Camera, capacity: Capacity,
-                      config: RenderConfig = RenderConfig()
-                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
+                      config: RenderConfig = RenderConfig(), with_image: bool = False
+                      ) -> tuple[jax.Array, jax.Array | None, jax.Array]:
     """Per-Gaussian blending weight summed over one camera's pixels, and the image; pure
     and jittable.
 
@@ -1020,49 +1021,56 @@ def contributions_jit(scene: Scene, camera: Camera, capacity: Capacity,
     the compositor's forward pass (`_chunk_weights`, shared with `composite`) with each
     chunk slot's weights summed over its pixels and scattered to the Gaussians; nothing is
     differentiated (faster to compile and run than taking it as the gradient of a
-    composited scalar feature). The same weights blend the colours into the image, which
-    is `render_jit`'s on a black background up to float rounding (a reference image for
-    free).
+    composited scalar feature). With `with_image`, the same weights also blend the
+    colours into the image, which is `render_jit`'s on a black background up to float
+    rounding (a reference image for little more work).
 
     Args:
       scene: the scene (n Gaussians); no gradients flow to it.
       camera: one camera.
       capacity: static buffer sizes (capacity and config are static under jit).
       config: renderer settings (`return_depth` is ignored).
+      with_image: also blend the image (static).
 
     Returns:
-      (weights (n,) float32, dimensionless, in pixels of full coverage; image (H, W, 3);
-      needed (2,) int32 to check against `capacity` as for `render_jit`).
+      (weights (n,) float32, dimensionless, in pixels of full coverage; image (H, W, 3), or
+      None without `with_image`; needed (2,) int32 to check against `capacity` as for
+      `render_jit`).
     """
     proj = jax.lax.stop_gradient(project(scene, camera, config))
     bins = bin_tiles(proj, camera, capacity, config)
     params = _features(proj, dataclasses.replace(config, return_depth=False))
+    n_feat = 3 if with_image else 0
+    params = params[:, :6 + n_feat]
     K, C = bins.gids.shape
     B = config.chunk_batch
     if params.shape[0] == 0:  # an empty scene: one transparent dummy to gather from
-        params = jnp.zeros((1, 9), params.dtype)
+        params = jnp.zeros((1, 6 + n_feat), params.dtype)
     gathered = params[jnp.maximum(bins.gids, 0)]
     gathered = gathered.at[..., 5].multiply((bins.gids >= 0).astype(params.dtype))
     tile = config.tile_size
     ntx, nty = tile_grid(camera, tile)
     n_tiles = ntx * nty
-    step = _skip_unused(functools.partial(_weight_step, ntx=ntx, tile=tile),
+    step = _skip_unused(functools.partial(_weight_step, ntx=ntx, tile=tile, n_feat=n_feat),
                         lambda carry, xs: (carry, (jnp.zeros((B, C), params.dtype),
-                                                   jnp.zeros((B, tile * tile, 3),
+                                                   jnp.zeros((B, tile * tile, n_feat),
                                                              params.dtype))), n_tiles)
     carry0 = (jnp.zeros(tile * tile, params.dtype), jnp.asarray(-1, bins.tiles.dtype))
-    xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 9))
+    xs = (bins.tiles.reshape(K // B, B), gathered.reshape(K // B, B, C, 6 + n_feat))
     _, (per_slot, color) = jax.lax.scan(step, carry0, xs)
     # empty slots (gid -1) go to a dropped extra segment
     gids = jnp.where(bins.gids >= 0, bins.gids, scene.count).reshape(-1)
     weights = jax.ops.segment_sum(per_slot.reshape(-1), gids, scene.count + 1)
+    if not with_image:
+        return weights[:scene.count], None, bins.needed
     # each chunk's colour already carries the transmittance in front of it: sum per tile
     color = jax.ops.segment_sum(color.reshape(K, tile * tile, 3), bins.tiles,
                                 n_tiles + 1)[:n_tiles]
     return weights[:scene.count], _tile_image(color, camera, tile), bins.needed
 
 
-_contributions_jit = jax.jit(contributions_jit, static_argnames=("capacity", "config"))
+_contributions_jit = jax.jit(contributions_jit,
+                             static_argnames=("capacity", "config", "with_image"))
 
 
 def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
@@ -1085,7 +1093,7 @@ def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
       max_retries: grown capacities to try per camera before raising `CapacityError`.
       progress: optional callback(cameras_done, cameras_total) after each camera.
       return_images: also return each camera's (H, W, 3) image (black background, as
-        `render` draws it up to float rounding; the pass computes them anyway).
+        `render` draws it up to float rounding), blended by the same pass.
 
     Returns:
       (n,) float32 summed weights (units: pixels); with `return_images`, (those weights,
@@ -1099,7 +1107,7 @@ def contributions(scene: Scene, cameras: Camera | Sequence[Camera], *,
         capacity = estimate_capacity(scene, cams, config)
 
     def call(cap, cam):
-        weights, image, needed = _contributions_jit(scene, cam, cap, config)
+        weights, image, needed = _contributions_jit(scene, cam, cap, config, return_images)
         return (weights, image), needed
 
     for done, cam in enumerate(cams, 1):

@@ -69,11 +69,10 @@ def camera_contributions(scene: Scene, cameras: Sequence[Camera], size: int,
     With the scene's own cameras (an inside-out capture: a room seen from within) this is
     the pass to use; an orbit from outside would see only the outside of the walls."""
     shrunk = pass_cameras(scene, 0, size, cameras)
-    hits, images = splat.contributions(scene, shrunk, progress=progress, return_images=True)
-    hits = np.asarray(hits, np.float64)
+    got = splat.contributions(scene, shrunk, progress=progress, return_images=return_images)
     if not return_images:
-        return hits
-    return hits, [np.asarray(image, np.float64) for image in images]
+        return np.asarray(got, np.float64)
+    return np.asarray(got[0], np.float64), [np.asarray(image, np.float64) for image in got[1]]
 
 
 def _at_most(camera: Camera, size: int) -> Camera:
@@ -85,12 +84,12 @@ def _at_most(camera: Camera, size: int) -> Camera:
 
 
 def rig_psnr(scene: Scene, cameras: Sequence[Camera], references: Sequence[np.ndarray]) -> float:
-    """Mean over `cameras` (each at most as large as the references) of the PSNR (dB,
-    black background) of `scene`'s renders against `references` (e.g. the full scene's
-    images from `camera_contributions`, rendered the same way); how
-    `ReduceConfig.colour_choice` ranks its candidates."""
-    size = max(max(cam.width, cam.height) for cam in cameras)
-    _, images = camera_contributions(scene, cameras, size, return_images=True)
+    """Mean over `cameras` of the PSNR (dB, black background) of `scene`'s renders against
+    `references` (e.g. the full scene's images from `camera_contributions` on the same
+    cameras, rendered the same way); how `ReduceConfig.colour_choice` ranks its
+    candidates."""
+    _, images = splat.contributions(scene, cameras, return_images=True)
+    images = [np.asarray(image, np.float64) for image in images]
     scores = []
     for image, ref in zip(images, references):
         mse = max(float(np.mean((image - ref) ** 2)), 1e-12)
