@@ -34,8 +34,10 @@ from bench_quality import SCENES  # noqa: E402  (the same scene files)
 
 def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]:
     """(training rig kind, RefineConfig changes, use validation) of a variant named
-    KIND[+MOD...]: KIND is "orbit", "sampled" (the default sampled rig) or "sampled-lK" (the
-    sampled rig with K image sizes, `RigConfig.levels`); each MOD adds its changes: "geom"
+    KIND[+MOD...]: KIND is "orbit", "sampled" (the default sampled rig) or "sampled" with
+    suffixes "-lK" (K image sizes, `RigConfig.levels`), "-sLO" (smallest image size LO x
+    the resolution, `RigConfig.scale_range[0]`) and "-zHI" (widest framing HI,
+    `RigConfig.zoom_range[1]`); each MOD adds its changes: "geom"
     trains geometry, "lr4" / "lr10" raise the appearance learning rates, "anchor" adds the
     anchor penalty, "val" stops early on the validation rig (scored every 50 steps), "crop"
     trains views larger than `resolution` on windows of that side (`RefineConfig.crop`), "b2"
@@ -50,7 +52,7 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
                  "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50},
                  "crop": {"crop": resolution}, "b2": {"batch": 2}}
     kind, *mods = name.split("+")
-    if (not re.fullmatch(r"orbit|sampled(-l[1-9][0-9]*)?", kind)
+    if (not re.fullmatch(r"orbit|sampled(-l[1-9][0-9]*)?(-s[0-9.]+)?(-z[0-9.]+)?", kind)
             or any(m not in modifiers for m in mods)):
         raise ValueError(f"unknown variant {name!r}")
     changes: dict = {}
@@ -94,11 +96,30 @@ def _cached(path: Path, make):
     return value
 
 
-def _levels(kind: str) -> int:
-    """Image sizes of a sampled rig kind ("sampled-lK": K; "sampled": the default)."""
+def rig_config(kind: str, resolution: int):
+    """The `RigConfig` of a sampled rig kind (see `variant_settings`; defaults elsewhere)."""
     from ghap_jax import rigs
 
-    return int(kind.split("-l")[1]) if "-l" in kind else rigs.RigConfig().levels
+    base = rigs.RigConfig(resolution=resolution)
+    parts = dict((m[0], m[1:]) for m in kind.split("-")[1:])
+    return dataclasses.replace(
+        base, levels=int(parts.get("l", base.levels)),
+        scale_range=(float(parts.get("s", base.scale_range[0])), base.scale_range[1]),
+        zoom_range=(base.zoom_range[0], float(parts.get("z", base.zoom_range[1]))))
+
+
+def _rig_key(kind: str, resolution: int) -> str:
+    """The cache name of a rig kind, resolved against today's defaults."""
+    if kind == "orbit":
+        return kind
+    cfg = rig_config(kind, resolution)
+    base = type(cfg)(resolution=resolution)
+    key = f"sampled-l{cfg.levels}"
+    if cfg.scale_range != base.scale_range:
+        key += f"-s{cfg.scale_range[0]:g}"
+    if cfg.zoom_range != base.zoom_range:
+        key += f"-z{cfg.zoom_range[1]:g}"
+    return key
 
 
 def scene_data(scene_name: str, kind: str, args) -> dict:
@@ -129,15 +150,16 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
                                                              seed=0).cameras)],
                     "same": [teacher_views(f, orbit_cameras(f, args.heldout, res, res,
                                                             seed=1).cameras)]}
-        cfg = rigs.RigConfig(resolution=res, levels=_levels(kind))
+        cfg = rig_config(kind, res)
         val_cfg = rigs.RigConfig(resolution=res, fov_range_deg=(20, 85), zoom_range=(0.3, 1.3))
-        return {"train": teacher_rig_views(f, rigs.sample_rig(f, args.views, cfg, seed=0)),
+        return {"train": teacher_rig_views(f, rigs.sample_rig(f, args.views, cfg,
+                                                              seed=args.rig_seed)),
                 "same": teacher_rig_views(f, rigs.sample_rig(f, args.heldout, cfg, seed=1)),
                 "validation": teacher_rig_views(f, rigs.sample_rig(f, args.heldout, val_cfg,
                                                                    seed=7))}
 
     # cached under the resolved rig ("sampled" is "sampled-l2" while 2 is the default)
-    rig = kind if kind == "orbit" else f"sampled-l{_levels(kind)}"
+    rig = _rig_key(kind, res) + (f"_seed{args.rig_seed}" if args.rig_seed else "")
     t0 = time.perf_counter()
     views = _cached(cache_path(args, scene_name, f"{rig}_v{args.views}"), train_rigs)
     cross = _cached(cache_path(args, scene_name, f"cross{args.per_cell}"), lambda: {
@@ -165,7 +187,7 @@ def run(scene_name: str, variant: str, args) -> dict:
     with cache_path(args, scene_name, refined_suffix(variant, args.steps)).open("wb") as f:
         pickle.dump(refined, f)  # for benchmarks/fig_compact.py
     row = {"scene": scene_name, "variant": variant, "ratio": args.ratio, "steps": args.steps,
-           "views": args.views, "resolution": args.resolution,
+           "views": args.views, "resolution": args.resolution, "rig_seed": args.rig_seed,
            "gaussians": int(data["reduced"].means.shape[0]),
            "teacher_s": round(data["teacher_s"], 1), "refine_s": round(t_refine, 1),
            "best_step": hist.best_step, "cells": {}}
@@ -189,9 +211,14 @@ def main() -> None:
     p.add_argument("--heldout", type=int, default=12)
     p.add_argument("--per-cell", type=int, default=4)
     p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--rig-seed", type=int, default=0,
+                   help="seed of the sampled training rig (not 1 or 7: the held-out and "
+                        "validation rigs' seeds), to see how much a cell moves with the rig")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "bench_crossrig"),
                    help="folder keeping the reduced scenes and teacher renders")
     args = p.parse_args()
+    if args.rig_seed in (1, 7):
+        p.error("--rig-seed 1 and 7 are the held-out and validation rigs' seeds")
     print(f"# load {os.getloadavg()}", file=sys.stderr, flush=True)
     import jax
 

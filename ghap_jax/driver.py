@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import allocation as quota_rules
-from ghap_jax import partition, visibility
+from ghap_jax import partition, splat, visibility
 from ghap_jax.cameras import Camera
 from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
@@ -80,6 +80,11 @@ class ReduceInfo(NamedTuple):
       colour_weight: the colour weight the blocks were solved with (the one chosen by
         `ReduceConfig.colour_choice`, seconds then also holding "choose": the renders
         that ranked them; else `gmr.colour_weight`).
+      prune: the pruning share used (chosen from `ReduceConfig.prune_choice`, else
+        `prune`); 0 when the pass did not run.
+      choice: every candidate the choices scored, in the order solved, as (pruning
+        share, colour weight, mean PSNR in dB on the pass's cameras, on the held-out rig
+        or None; see `driver._solve_choosing`); empty without a choice.
     """
 
     input_count: int
@@ -96,6 +101,8 @@ class ReduceInfo(NamedTuple):
     filled: int = 0
     pruned: int = 0
     colour_weight: float = 0.0
+    prune: float = 0.0
+    choice: tuple = ()
 
 
 class FileReduceInfo(NamedTuple):
@@ -221,14 +228,16 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
       sink: a `MemorySink` or `PlyAppendSink`; gets `count` rows in block order.
       ratio, count: exactly one: the fraction in (0, 1), or the exact number, to keep.
       config: settings.
-      progress: optional callback(done, total) after each view of the pruning pass and
-        each batch of blocks: total is the pass's views plus the blocks.
+      progress: optional callback(done, total) after each view of the pruning pass (and
+        of the choices' rig) and each batch of blocks: total is the views plus the blocks
+        of every candidate solved.
       blocks: a precomputed KD partition of the source's means (`kd_partition`), e.g.
         shared by the levels of an LOD chain; built from `config.partition` if None.
       allocation: the quotas per block (`plan.block_quotas` by default).
       prune_cameras: the cameras of the pruning pass (`ReduceConfig.prune`), e.g. the
         scene's own (required for inside-out captures), each shrunk to at most
-        `config.prune_size` px on its longer side; None: the data-free orbit rig.
+        `config.prune_size` px on its longer side; None: the data-free orbit rig. The
+        choices (`prune_choice`, `colour_choice`) then score on them too.
 
     Returns:
       `ReduceInfo`.
@@ -241,102 +250,178 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
     depth = None if blocks is None else int(np.log2(blocks.index.shape[0]))
     plan = make_plan(source.count, config, ratio=ratio, count=count, allocation=allocation,
                      depth=depth)
-    pruned, rig = 0, None
-    if blocks is None:
-        source, pruned, progress, rig = prune(source, plan.count, config, progress, seconds,
-                                              prune_cameras)
-    n = source.count
-    if pruned:
-        plan = make_plan(n, config, count=plan.count, allocation=allocation)
-    if blocks is None:
-        blocks = kd_partition(source.means(), plan.depth, config.partition.axis)
+    measured = None if blocks is not None else measure(source, plan.count, config, progress,
+                                                        seconds, prune_cameras)
+    if measured is None:
+        candidates = [_Candidate(source, 0, config.prune,
+                                 *_blocked(source, plan, config, allocation, blocks, seconds))]
+        weights, views = (config.gmr.colour_weight,), 0
+    else:
+        candidates = _pruned_candidates(source, plan, config, allocation, measured, seconds)
+        weights, views = config.colour_weights, measured.views
     if hasattr(source, "release_means"):
         source.release_means()
+    if len(candidates) * len(weights) == 1:
+        chosen, weight, scores = candidates[0], weights[0], ()
+        stats = _solve_into(chosen.source, sink, chosen.blocks, chosen.plan, config,
+                            _offset(progress, views, 0, chosen.plan.num_blocks), seconds)
+    else:
+        chosen, weight, stats, scores = _solve_choosing(candidates, weights, sink, config,
+                                                        progress, views, seconds, measured)
+    seconds["total"] = time.perf_counter() - t0
+    return reduce_info(chosen.plan, stats, config, seconds)._replace(
+        input_count=source.count, pruned=chosen.pruned, colour_weight=weight,
+        prune=chosen.fraction if measured is not None else 0.0, choice=scores)
+
+
+class _Pass(NamedTuple):
+    """What the contribution pass measured (`measure`)."""
+
+    hits: np.ndarray     # (n,) rendered contribution of every Gaussian
+    views: int           # views rendered: the pass's, then the held-out rig's
+    rig: tuple | None    # (the pass's cameras, the full scene's images on them) when
+    #                      there is a choice, else None
+    held: tuple | None   # the same on `visibility.choice_cameras` when pruning shares
+    #                      are chosen from the data-free orbit, else None
+
+
+class _Candidate(NamedTuple):
+    """One pruned source with its partition, ready to solve."""
+
+    source: Source
+    pruned: int
+    fraction: float
+    plan: Plan
+    blocks: partition.Blocks
+
+
+def _offset(progress: Progress | None, views: int, before: int, total: int
+            ) -> Progress | None:
+    """A blocks' callback reporting on one bar after `views` views and `before` blocks
+    of earlier candidates, out of `views + total`."""
+    if progress is None:
+        return None
+    return lambda done, _: progress(views + before + done, views + total)
+
+
+def measure(source: Source, count: int, config: ReduceConfig, progress: Progress | None,
+            seconds: dict, cameras: Sequence[Camera] | None = None) -> _Pass | None:
+    """The pruning pass (`ReduceConfig.prune`) over `cameras` (None: the data-free orbit
+    rig) and, when there is a choice, the full scene's renders that rank the candidates
+    (see `_solve_choosing`); None when the pass does not run."""
+    n = source.count
+    if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
+        return None
+    t = time.perf_counter()
+    scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
+    cams = visibility.pass_cameras(scene, config.prune_views, config.prune_size, cameras)
+    choosing = len(config.prune_fractions) * len(config.colour_weights) > 1
+    extra = visibility.choice_cameras(scene, config.choice_views, config.prune_size) \
+        if len(config.prune_fractions) > 1 and cameras is None else []
+    total = len(cams) + len(extra)
+    report = None if progress is None else (lambda done, _: progress(done, total))
+    got = visibility.camera_contributions(scene, cams, config.prune_size, progress=report,
+                                          return_images=choosing)
+    hits, rig = (got[0], (cams, got[1])) if choosing else (got, None)
+    held = rig if choosing and cameras is not None else None
+    if extra:
+        later = None if progress is None else \
+            (lambda done, _: progress(len(cams) + done, total))
+        _, images = splat.contributions(scene, extra, progress=later, return_images=True)
+        held = (extra, [np.asarray(image, np.float64) for image in images])
+    seconds["prune"] = time.perf_counter() - t
+    return _Pass(np.asarray(hits, np.float64), total, rig, held)
+
+
+def _pruned_candidates(source: Source, plan: Plan, config: ReduceConfig,
+                       allocation: Allocation, measured: _Pass, seconds: dict
+                       ) -> list[_Candidate]:
+    """One partitioned source per distinct drop set of `config.prune_fractions`."""
+    out, seen = [], set()
+    for fraction in config.prune_fractions:
+        drop = visibility.droppable(measured.hits, fraction, keep_at_least=plan.count)
+        if drop.size in seen:  # the same Gaussians: nested sets of equal size
+            continue
+        seen.add(drop.size)
+        sub, sub_plan = source, plan
+        if drop.size:
+            sub = SubsetSource(source, np.setdiff1d(np.arange(source.count), drop))
+            sub_plan = make_plan(sub.count, config, count=plan.count, allocation=allocation)
+        out.append(_Candidate(sub, int(drop.size), fraction,
+                              *_blocked(sub, sub_plan, config, allocation, None, seconds)))
+    return out
+
+
+def _blocked(source: Source, plan: Plan, config: ReduceConfig, allocation: Allocation,
+             blocks: partition.Blocks | None, seconds: dict) -> tuple[Plan, partition.Blocks]:
+    """The plan and padded KD blocks a source is solved with (error quotas applied)."""
+    t = time.perf_counter()
+    if blocks is None:
+        blocks = kd_partition(source.means(), plan.depth, config.partition.axis)
     blocks = pad_blocks(partition.Blocks(np.asarray(blocks.index), np.asarray(blocks.mask)),
                         plan.block_size)
-    seconds["partition"] = time.perf_counter() - t0 - seconds.get("prune", 0.0)
+    seconds["partition"] += time.perf_counter() - t
     if config.allocation == "error" and allocation is block_quotas \
             and plan.count >= plan.num_blocks:  # else every block can't keep one
         t1 = time.perf_counter()
         quotas = error_quotas(source, blocks, plan, config)
-        plan = make_plan(n, config, count=plan.count, allocation=lambda *_: quotas,
-                         depth=plan.depth)
-        seconds["allocate"] = time.perf_counter() - t1
-    if rig is not None and len(config.colour_choice) > 1:
-        stats, weight = _solve_choosing(source, sink, blocks, plan, config, progress,
-                                        seconds, rig)
-    else:
-        stats = _solve_into(source, sink, blocks, plan, config, progress, seconds)
-        weight = config.gmr.colour_weight
-    seconds["total"] = time.perf_counter() - t0
-    return reduce_info(plan, stats, config, seconds)._replace(
-        input_count=n + pruned, pruned=pruned, colour_weight=weight)
+        plan = make_plan(source.count, config, count=plan.count,
+                         allocation=lambda *_: quotas, depth=plan.depth)
+        seconds["allocate"] = seconds.get("allocate", 0.0) + time.perf_counter() - t1
+    return plan, blocks
 
 
-def prune(source: Source, count: int, config: ReduceConfig, progress: Progress | None,
-          seconds: dict, cameras: Sequence[Camera] | None = None
-          ) -> tuple[Source, int, Progress | None, tuple | None]:
-    """The source without its negligible Gaussians (`ReduceConfig.prune`), measured over
-    `cameras` (None: the data-free orbit rig).
+def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink: Sink,
+                    config: ReduceConfig, progress: Progress | None, views: int,
+                    seconds: dict, measured: _Pass
+                    ) -> tuple[_Candidate, float, BlockStats, tuple]:
+    """Solve every candidate once per colour weight and put the best into `sink`.
 
-    Returns:
-      (the source to reduce, Gaussians dropped, the progress callback for the blocks,
-      offset by the pass's views so one bar covers both, and the pass's (cameras, the
-      whole scene's images on them, None without a colour choice) when it ran, else None).
-    """
-    n = source.count
-    if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
-        return source, 0, progress, None
-    t = time.perf_counter()
-    scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
-    cams = visibility.pass_cameras(scene, config.prune_views, config.prune_size, cameras)
-    views = len(cams)
-    choosing = len(config.colour_choice) > 1  # the choice's references: the pass's images
-    got = visibility.camera_contributions(scene, cams, config.prune_size, progress=progress,
-                                          return_images=choosing)
-    hits, images = got if choosing else (got, None)
-    drop = visibility.droppable(hits, config.prune, keep_at_least=count)
-    seconds["prune"] = time.perf_counter() - t
-    if progress is not None:
-        def blocks_progress(done: int, total: int) -> None:
-            progress(views + done, views + total)
-    else:
-        blocks_progress = None
-    rig = (cams, images)
-    if drop.size == 0:
-        return source, 0, blocks_progress, rig
-    return SubsetSource(source, np.setdiff1d(np.arange(n), drop)), int(drop.size), \
-        blocks_progress, rig
+    Two stages, each by the mean PSNR of the renders against the full scene's (ties: the
+    first): per pruning share, the colour weight is chosen on the pass's own cameras;
+    between the shares' winners, on a rig the pass did not see (`measured.held`): the
+    Gaussians a share drops are by construction those that matter least on the pass's
+    cameras, so those cameras would always favour dropping more. With given cameras
+    (no data-free rig fits an inside-out capture) both stages use them.
 
-
-def _solve_choosing(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan,
-                    config: ReduceConfig, progress: Progress | None, seconds: dict,
-                    rig: tuple) -> tuple[BlockStats, float]:
-    """Solve once per weight of `config.colour_choice` and put the reduction that renders
-    closest to the whole scene on the pruning pass's cameras into `sink` (ties: the
-    first). Returns its stats and weight."""
-    cams, references = rig
+    Returns the chosen candidate, its weight and stats, and every candidate as (pruning
+    share, colour weight, PSNR on the pass's cameras, PSNR on the held-out rig or None
+    where it was not rendered there)."""
     seconds["choose"] = 0.0
-    k = len(config.colour_choice)
     # The term on for every candidate (its weight traced): one program solves them all.
     switched = dataclasses.replace(
-        config, gmr=dataclasses.replace(config.gmr, colour_weight=max(config.colour_choice)))
-    best = None
-    for i, weight in enumerate(config.colour_choice):
-        step = None if progress is None else \
-            (lambda done, total, i=i: progress(i * total + done, k * total))
-        got = MemorySink()
-        stats = _solve_into(source, got, blocks, plan, switched, step, seconds, weight)
-        t = time.perf_counter()
-        score = visibility.rig_psnr(got.scene, cams, references)
-        seconds["choose"] += time.perf_counter() - t
-        if best is None or score > best[0]:
-            best = (score, weight, got.scene, stats)
-    _, weight, rows, stats = best
-    sink.begin(plan.count)
+        config, gmr=dataclasses.replace(config.gmr, colour_weight=max(weights)))
+    total = len(weights) * sum(c.plan.num_blocks for c in candidates)
+    before, scores, finalists = 0, [], []
+    for cand in candidates:
+        best = None
+        for weight in weights:
+            got = MemorySink()
+            stats = _solve_into(cand.source, got, cand.blocks, cand.plan, switched,
+                                _offset(progress, views, before, total), seconds, weight)
+            before += cand.plan.num_blocks
+            score = _timed_psnr(got.scene, measured.rig, seconds)
+            scores.append([cand.fraction, float(weight), round(score, 4), None])
+            if best is None or score > best[0]:
+                best = (score, len(scores) - 1, cand, float(weight), got.scene, stats)
+        finalists.append(best)
+    if len(finalists) > 1:
+        for final in finalists:
+            scores[final[1]][3] = round(_timed_psnr(final[4], measured.held, seconds), 4)
+        finalists.sort(key=lambda f: -scores[f[1]][3])  # stable: ties keep the first
+    _, _, cand, weight, rows, stats = finalists[0]
+    sink.begin(cand.plan.count)
     sink.append(rows)
     sink.finish()
-    return stats, weight
+    return cand, weight, stats, tuple(tuple(s) for s in scores)
+
+
+def _timed_psnr(scene: Scene, rig: tuple, seconds: dict) -> float:
+    """`visibility.rig_psnr` on rig = (cameras, references), its time added to "choose"."""
+    t = time.perf_counter()
+    score = visibility.rig_psnr(scene, *rig)
+    seconds["choose"] += time.perf_counter() - t
+    return score
 
 
 class _Discard:

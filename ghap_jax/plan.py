@@ -88,9 +88,21 @@ class ReduceConfig:
         edges (the biker's logo on black leather) and costs smooth ones (the donut);
         the default chooses between none and 0.25 (benchmarks/RESULTS.md, "Eighth
         session"). Empty: always `gmr.colour_weight`.
+      prune_choice: shares for `prune` to choose from: when the pass runs and this holds
+        two or more, the scene is reduced once per share (and per colour weight of
+        `colour_choice`); the colour weight is chosen per share as below, and the share
+        by the renders' mean PSNR against the full scene on a rig the pass did not see
+        (the pass's cameras would favour dropping more: what a share drops is what
+        matters least there). `ReduceInfo.prune` says which was kept; empty: always
+        `prune`, which must be one of the shares otherwise (0 turns the pass and both
+        choices off). A larger share suits SH-3 at 5% and costs the biker's close-ups
+        (benchmarks/RESULTS.md, "Tenth session").
       prune_views, prune_size: the contribution pass's orbit rig; given cameras
         (`driver.run(prune_cameras=...)`, `compact --cameras`) are shrunk to at most
         `prune_size` px on their longer side instead.
+      choice_views: the held-out rig of the share's choice: this many data-free cameras
+        of `prune_size`^2 px from `rigs.sample_rig` (close-ups to the whole scene,
+        `visibility.choice_cameras`); with given cameras both choices score on those.
       shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
         XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
@@ -112,6 +124,8 @@ class ReduceConfig:
     prune_views: int = 16
     prune_size: int = 128
     colour_choice: tuple[float, ...] = (0.0, 0.25)
+    prune_choice: tuple[float, ...] = (0.02, 0.05)
+    choice_views: int = 16
 
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
@@ -132,6 +146,16 @@ class ReduceConfig:
         if any(not 0.0 <= w < float("inf") for w in self.colour_choice):
             raise ValueError(f"colour_choice must hold finite weights >= 0, got "
                              f"{self.colour_choice}")
+        if any(not 0.0 <= f < 1.0 for f in self.prune_choice):
+            raise ValueError(f"prune_choice must hold fractions in [0, 1), got "
+                             f"{self.prune_choice}")
+        if self.prune > 0 and len(self.prune_choice) > 1 \
+                and self.prune not in self.prune_choice:
+            raise ValueError(f"prune={self.prune} would be ignored: prune_choice "
+                             f"{self.prune_choice} chooses the share; pass prune_choice=() "
+                             f"to fix it")
+        if self.choice_views < 1:
+            raise ValueError(f"choice_views must be positive, got {self.choice_views}")
         if self.prune_views < 1 or self.prune_size < 8:
             raise ValueError(f"prune needs at least 1 view of at least 8 px, got "
                              f"{self.prune_views} of {self.prune_size}")
@@ -145,8 +169,19 @@ class ReduceConfig:
                                      init="random", stop_on_cycle=False),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
                    colour="nearest", opacity="nearest", min_variance=1e-6, prune=0.0,
-                   colour_choice=())
+                   colour_choice=(), prune_choice=())
         return dataclasses.replace(base, **changes)
+
+    @property
+    def prune_fractions(self) -> tuple[float, ...]:
+        """The pruning shares a reduction with the pass tries (`prune_choice`, else `prune`)."""
+        return self.prune_choice if len(self.prune_choice) > 1 else (self.prune,)
+
+    @property
+    def colour_weights(self) -> tuple[float, ...]:
+        """The colour weights a reduction with the pass tries (`colour_choice`, else
+        `gmr.colour_weight`)."""
+        return self.colour_choice if len(self.colour_choice) > 1 else (self.gmr.colour_weight,)
 
     @property
     def solve_settings(self) -> "SolveSettings":

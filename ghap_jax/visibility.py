@@ -17,7 +17,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ghap_jax import splat
+from ghap_jax import rigs, splat
 from ghap_jax.cameras import Camera, orbit_cameras, resize
 from ghap_jax.scene import Scene
 
@@ -25,6 +25,7 @@ from ghap_jax.scene import Scene
 # whole scene at once, which an out-of-core (streamed) reduction must not need.
 PRUNE_MAX_GAUSSIANS = 1 << 22
 PRUNE_SEED = 7  # orbit rig of the contribution pass (the quality rigs use other seeds)
+CHOICE_SEED = 11  # sampled rig the reduction's choices score on (`choice_cameras`)
 
 
 def droppable(contributions: np.ndarray, fraction: float, keep_at_least: int) -> np.ndarray:
@@ -95,6 +96,14 @@ def rig_psnr(scene: Scene, cameras: Sequence[Camera], references: Sequence[np.nd
         mse = max(float(np.mean((image - ref) ** 2)), 1e-12)
         scores.append(10.0 * np.log10(1.0 / mse))
     return float(np.mean(scores))
+
+
+def choice_cameras(scene: Scene, views: int, size: int) -> list[Camera]:
+    """The data-free cameras `ReduceConfig.prune_choice` and `colour_choice` score on:
+    `views` cameras of size^2 px from `rigs.sample_rig` (seed `CHOICE_SEED`): stratified
+    directions, close-ups to the whole scene, fields of view 30-70 degrees."""
+    config = rigs.RigConfig(resolution=size, levels=1, scale_range=(1.0, 1.0))
+    return list(rigs.sample_rig(scene, views, config, seed=CHOICE_SEED).cameras)
 
 
 def pass_cameras(scene: Scene, views: int, size: int,

@@ -29,13 +29,13 @@ from ghap_jax.scene import (
 
 N = 3_000
 # "default" runs the contribution pass (ReduceConfig.prune) on every hostile case, with
-# one colour weight (the choice between weights solves twice; `test_visibility` tests it,
-# and `test_default_with_its_colour_choice_on_hostile_values` below on hostile values);
+# one colour weight and one pruning share (the choices solve four times; `test_visibility`
+# tests them, and `test_default_with_its_choices_on_hostile_values` below on hostile values);
 # the other configurations test the merge itself and skip the pass (each pass compiles
 # for its case)
 CONFIGS = {cost: ReduceConfig(gmr=GMRConfig(cost=cost, covariance_update="moment"), prune=0.0)
            for cost in ("frobenius", "kl")}
-CONFIGS["default"] = ReduceConfig(colour_choice=())
+CONFIGS["default"] = ReduceConfig(colour_choice=(), prune_choice=())
 CONFIGS["ink"] = ReduceConfig(weight="ink", opacity="ink", prune=0.0)
 
 
@@ -83,11 +83,12 @@ def test_degenerate_scene_reduces_to_exact_count_of_finite_gaussians(case, cost)
     assert np.all(np.abs(np.asarray(reduced.opacity_logits)) <= OPACITY_LOGIT_LIMIT)
 
 
-def test_default_with_its_colour_choice_on_hostile_values():
+def test_default_with_its_choices_on_hostile_values():
     scene = CASES["opacity logits +-1e30"]()
-    reduced, info = reduce(scene, count=N // 10)  # every default: pass, choice, merge
+    reduced, info = reduce(scene, count=N // 10)  # every default: pass, choices, merge
     assert reduced.count == N // 10 and _finite(reduced) and info.pruned > 0
     assert info.colour_weight in ReduceConfig().colour_choice and "choose" in info.seconds
+    assert info.prune in ReduceConfig().prune_choice and len(info.choice) >= 2
 
 
 def test_repairs_are_the_documented_ones():

@@ -51,7 +51,8 @@ def test_the_hidden_gaussian_is_the_one_dropped():
     assert hits[hidden] < 1e-2 * np.median(hits)  # only seen through 1% transmittance
     np.testing.assert_array_equal(visibility.droppable(hits, 1e-4, keep_at_least=10),
                                   [hidden])
-    config = dataclasses.replace(gj.ReduceConfig(), prune=1e-4, prune_views=8, prune_size=64)
+    config = dataclasses.replace(gj.ReduceConfig(), prune=1e-4, prune_views=8, prune_size=64,
+                                 prune_choice=())
     reduced, info = gj.reduce(scene, count=20, config=config)
     assert (info.pruned, info.input_count, info.output_count, reduced.count) == \
         (1, scene.count, 20, 20)
@@ -67,7 +68,7 @@ def test_pruned_reduction_is_ghap_of_the_kept_gaussians(sh3):
     """With pruning, reduce = prune=0 GHAP of exactly the Gaussians the pass keeps (one
     colour weight here: the choice between weights has its own test below)."""
     config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64,
-                                 colour_choice=())
+                                 colour_choice=(), prune_choice=())
     count = 900
     hits = visibility.orbit_contributions(sh3, 4, 64)
     drop = visibility.droppable(hits, config.prune, keep_at_least=count)
@@ -151,7 +152,8 @@ def test_an_inside_out_capture_is_pruned_by_its_own_cameras():
                                   count)
     assert np.isin(thing, orbit).all()  # from outside the walls hide it: all dropped
     assert not np.isin(thing, inside).any()  # from inside it is seen
-    config = dataclasses.replace(gj.ReduceConfig(), prune_size=64, prune_views=8)
+    config = dataclasses.replace(gj.ReduceConfig(), prune_size=64, prune_views=8,
+                                 prune_choice=())
     _, info = gj.reduce(scene, count=count, config=config, prune_cameras=cams)
     _, info_orbit = gj.reduce(scene, count=count, config=config)
     assert (info.pruned, info_orbit.pruned) == (inside.size, orbit.size)
@@ -171,14 +173,26 @@ def test_given_cameras_are_shrunk_to_the_pass_size():
                                np.asarray(splat.contributions(scene, [small])), rtol=1e-6)
 
 
-def test_colour_choice_keeps_the_weight_that_renders_closest(sh3, monkeypatch):
-    """The default solves once per `colour_choice` weight, with one batch program (the
-    weight traced), and keeps the reduction with the best mean PSNR against the full
-    scene on the pruning pass's cameras."""
+def _psnr_on(scene, cams, full) -> float:
+    """Mean PSNR (dB) of `scene`'s renders (the renderer, black) against `full`'s images."""
+    from ghap_jax import splat
+
+    mses = [np.mean((np.asarray(splat.render(scene, c).image, np.float64) - f) ** 2)
+            for c, f in zip(cams, full)]
+    return float(np.mean([10 * np.log10(1 / m) for m in mses]))
+
+
+def test_the_choices_keep_the_candidate_that_renders_closest(sh3, monkeypatch):
+    """The default solves once per (pruning share, colour weight) of `prune_choice` x
+    `colour_choice`, with one batch program per share (the weight traced). Per share it
+    keeps the weight with the best mean PSNR against the full scene on the pass's own
+    cameras; between the shares, the one best on the held-out sampled rig. Each
+    candidate is the reduction with both values fixed."""
     from ghap_jax import driver, programs, splat
 
-    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64)
-    assert len(config.colour_choice) == 2
+    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64,
+                                 choice_views=4)
+    assert len(config.colour_choice) == 2 and len(config.prune_choice) == 2
     count = 900
     seen, built = [], []
 
@@ -190,36 +204,65 @@ def test_colour_choice_keeps_the_weight_that_renders_closest(sh3, monkeypatch):
         patch.setattr(driver, "batch_program", recording)
         ours, info = gj.reduce(sh3, count=count, config=config,
                                progress=lambda done, total: seen.append((done, total)))
-    assert len(built) == 2 and built[0] == built[1]  # both weights, one program
-    cams = visibility.pass_cameras(sh3, 4, 64)
-    full = [np.asarray(splat.render(sh3, c).image, np.float64) for c in cams]
-    scores, scenes = {}, {}
-    for w in config.colour_choice:
-        fixed = dataclasses.replace(config, colour_choice=(),
-                                    gmr=dataclasses.replace(config.gmr, colour_weight=w))
-        scenes[w], fixed_info = gj.reduce(sh3, count=count, config=fixed)
-        assert fixed_info.colour_weight == w and "choose" not in fixed_info.seconds
-        mses = [np.mean((np.asarray(splat.render(scenes[w], c).image, np.float64) - f) ** 2)
-                for c, f in zip(cams, full)]
-        scores[w] = np.mean([10 * np.log10(1 / m) for m in mses])
-    a, b = config.colour_choice
-    assert not np.array_equal(scenes[a].means, scenes[b].means)  # two distinct candidates
-    best = max(scores, key=scores.get)
-    assert info.colour_weight == best and "choose" in info.seconds
+    assert len(built) == 4 and built[0] == built[1] and built[2] == built[3]
+    own, held = visibility.pass_cameras(sh3, 4, 64), visibility.choice_cameras(sh3, 4, 64)
+    assert not any(np.allclose(c.R, o.R) for c in held for o in own)  # another rig
+    full = {k: [np.asarray(splat.render(sh3, c).image, np.float64) for c in cams]
+            for k, cams in (("own", own), ("held", held))}
+    on_own, scenes, blocks = {}, {}, {}
+    for f in config.prune_choice:
+        for w in config.colour_choice:
+            fixed = dataclasses.replace(config, colour_choice=(), prune_choice=(), prune=f,
+                                        gmr=dataclasses.replace(config.gmr, colour_weight=w))
+            scenes[f, w], fixed_info = gj.reduce(sh3, count=count, config=fixed)
+            assert (fixed_info.prune, fixed_info.colour_weight) == (f, w)
+            assert "choose" not in fixed_info.seconds and fixed_info.choice == ()
+            on_own[f, w], blocks[f] = _psnr_on(scenes[f, w], own, full["own"]), \
+                fixed_info.num_blocks
+    assert len({scenes[k].means.tobytes() for k in scenes}) == 4  # four distinct candidates
+    finalists = {f: max(config.colour_choice, key=lambda w: on_own[f, w])
+                 for f in config.prune_choice}
+    on_held = {f: _psnr_on(scenes[f, w], held, full["held"]) for f, w in finalists.items()}
+    best_f = max(on_held, key=on_held.get)
+    best = (best_f, finalists[best_f])
+    assert [(f, w) for f, w, *_ in info.choice] == list(on_own)
+    np.testing.assert_allclose([a for *_, a, _ in info.choice], list(on_own.values()),
+                               atol=0.01)
+    for f, w, _, b in info.choice:  # only each share's winner is rendered on the held rig
+        assert (b is None) == (finalists[f] != w)
+        assert b is None or abs(b - on_held[f]) < 0.01
+    assert (info.prune, info.colour_weight) == best and "choose" in info.seconds
     for x, y in zip(ours.__dict__.values(), scenes[best].__dict__.values()):
         if not isinstance(x, dict):  # the extras (SH-3's normals) are copied from donors
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    # one bar: the pass's 4 views, then the blocks once per candidate
-    blocks = info.num_blocks
-    assert seen[:4] == [(v, 4) for v in range(1, 5)]
-    assert seen[-1] == (4 + 2 * blocks, 4 + 2 * blocks)
+    # one bar: the pass's 4 views and the held rig's 4, then the blocks once per candidate
+    total = 8 + 2 * sum(blocks.values())
+    assert seen[:8] == [(v, 8) for v in range(1, 9)] and seen[-1] == (total, total)
     assert all(d <= e for (d, _), (e, _) in zip(seen, seen[1:]))
 
 
-def test_no_colour_choice_without_the_pass(sh3):
+def test_shares_that_drop_the_same_gaussians_are_solved_once(sh3):
+    """Near the input count the floor (keep the target count) caps both shares at the
+    same drop set: one candidate per colour weight, not two."""
+    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64,
+                                 choice_views=4)
+    count = sh3.count - 5
+    _, info = gj.reduce(sh3, count=count, config=config)
+    assert info.pruned == 5 and [f for f, *_ in info.choice] == [0.02, 0.02]
+    with pytest.raises(ValueError, match="prune_choice"):
+        gj.ReduceConfig(prune_choice=(0.02, 1.0))
+    with pytest.raises(ValueError, match="choice_views"):
+        gj.ReduceConfig(choice_views=0)
+    with pytest.raises(ValueError, match="prune=0.01 would be ignored"):
+        gj.ReduceConfig(prune=0.01)  # the choice would overrule it: say so
+    assert gj.ReduceConfig(prune=0.01, prune_choice=()).prune_fractions == (0.01,)
+
+
+def test_no_choice_without_the_pass(sh3):
     config = dataclasses.replace(gj.ReduceConfig(), prune=0.0)
     _, info = gj.reduce(sh3, count=900, config=config)
     assert info.colour_weight == config.gmr.colour_weight == 0.0
     assert "choose" not in info.seconds and info.pruned == 0
+    assert info.prune == 0.0 and info.choice == ()
     with pytest.raises(ValueError, match="colour_choice"):
         gj.ReduceConfig(colour_choice=(0.0, -1.0))

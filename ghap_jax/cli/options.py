@@ -105,7 +105,9 @@ OPTIONS: tuple[Option, ...] = (
            "barycentre)", choices=("auto", "mean", "moment")),
     Option("--prune", "prune", "before merging, drop the least visible Gaussians whose "
            "rendered contributions on 16 data-free orbit views add up to at most this "
-           "share of the total (default 0.02; 0: off)", float),
+           "share of the total (default: 0.02 or 0.05, whichever renders closer to the "
+           "input on 16 other data-free views; given, that share alone; 0: off)", float,
+           fields=lambda v: {"prune": v, "prune_choice": ()}),
     Option("--colour-weight", "gmr.colour_weight", "weight of a colour term in the cost, "
            "so clusters do not mix light and dark members (default: 0 or 0.25, whichever "
            "renders closer to the input on the pruning pass's views; given, that weight "

@@ -150,14 +150,17 @@ def method_report(info, config) -> tuple[dict, str]:
         "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
         "frobenius_unit": config.gmr.frobenius_unit,
         "colour": config.colour, "opacity": config.opacity, "weight": config.weight,
-        "prune": config.prune, "pruned": info.pruned,
+        "prune": info.prune, "prune_choice": list(config.prune_choice), "pruned": info.pruned,
         "colour_weight": info.colour_weight, "colour_choice": list(config.colour_choice),
+        "choice": [{"prune": f, "colour_weight": w, "psnr_pass": a, "psnr_held_out": b}
+                   for f, w, a, b in info.choice],
     }
     words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
              f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
     if info.pruned:
         words = f"{info.pruned:,} unseen or faint Gaussians dropped first, " + words
-    if len(config.colour_choice) > 1 and "choose" in info.seconds:
-        words += f", colour weight {info.colour_weight:g} chosen"
+    if "choose" in info.seconds:
+        words += f", pruning share {info.prune:g} and colour weight {info.colour_weight:g} " \
+                 f"chosen from {len(info.choice)} candidates"
     return fields, words
 
