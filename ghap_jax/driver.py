@@ -320,14 +320,17 @@ def measure(source: Source, count: int, config: ReduceConfig, progress: Progress
         if len(config.prune_fractions) > 1 and cameras is None else []
     total = len(cams) + len(extra)
     report = None if progress is None else (lambda done, _: progress(done, total))
+    # one renderer for both rigs (buffers sized for either; the results do not change)
+    capacity = splat.estimate_capacity(scene, cams + extra) if extra else None
     got = visibility.camera_contributions(scene, cams, config.prune_size, progress=report,
-                                          return_images=choosing)
+                                          return_images=choosing, capacity=capacity)
     hits, rig = (got[0], (cams, got[1])) if choosing else (got, None)
     held = rig if choosing and cameras is not None else None
     if extra:
         later = None if progress is None else \
             (lambda done, _: progress(len(cams) + done, total))
-        _, images = splat.contributions(scene, extra, progress=later, return_images=True)
+        _, images = splat.contributions(scene, extra, progress=later, return_images=True,
+                                        capacity=capacity)
         held = (extra, [np.asarray(image, np.float64) for image in images])
     seconds["prune"] = time.perf_counter() - t
     return _Pass(np.asarray(hits, np.float64), total, rig, held)
@@ -392,7 +395,9 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink
     switched = dataclasses.replace(
         config, gmr=dataclasses.replace(config.gmr, colour_weight=max(weights)))
     total = len(weights) * sum(c.plan.num_blocks for c in candidates)
+    held = [] if measured.held is None or measured.held is measured.rig else measured.held[0]
     before, scores, finalists = 0, [], []
+    capacities = {"cameras": list(measured.rig[0]) + list(held)}
     for cand in candidates:
         best = None
         for weight in weights:
@@ -400,14 +405,15 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink
             stats = _solve_into(cand.source, got, cand.blocks, cand.plan, switched,
                                 _offset(progress, views, before, total), seconds, weight)
             before += cand.plan.num_blocks
-            score = _timed_psnr(got.scene, measured.rig, seconds)
+            score = _timed_psnr(got.scene, measured.rig, seconds, capacities)
             scores.append([cand.fraction, float(weight), round(score, 4), None])
             if best is None or score > best[0]:
                 best = (score, len(scores) - 1, cand, float(weight), got.scene, stats)
         finalists.append(best)
     if len(finalists) > 1:
         for final in finalists:
-            scores[final[1]][3] = round(_timed_psnr(final[4], measured.held, seconds), 4)
+            scores[final[1]][3] = round(_timed_psnr(final[4], measured.held, seconds,
+                                                    capacities), 4)
         finalists.sort(key=lambda f: -scores[f[1]][3])  # stable: ties keep the first
     _, _, cand, weight, rows, stats = finalists[0]
     sink.begin(cand.plan.count)
@@ -416,10 +422,14 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink
     return cand, weight, stats, tuple(tuple(s) for s in scores)
 
 
-def _timed_psnr(scene: Scene, rig: tuple, seconds: dict) -> float:
-    """`visibility.rig_psnr` on rig = (cameras, references), its time added to "choose"."""
+def _timed_psnr(scene: Scene, rig: tuple, seconds: dict, capacities: dict) -> float:
+    """`visibility.rig_psnr` on rig = (cameras, references), its time added to "choose";
+    the candidates (all of one count) share the renderer's buffers sized for the first,
+    on both rigs (`capacities`, filled here), so one program renders them all."""
     t = time.perf_counter()
-    score = visibility.rig_psnr(scene, *rig)
+    if "shared" not in capacities:
+        capacities["shared"] = splat.estimate_capacity(scene, capacities["cameras"])
+    score = visibility.rig_psnr(scene, *rig, capacity=capacities["shared"])
     seconds["choose"] += time.perf_counter() - t
     return score
 

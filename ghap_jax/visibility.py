@@ -61,16 +61,19 @@ def orbit_contributions(scene: Scene, views: int, size: int,
 
 def camera_contributions(scene: Scene, cameras: Sequence[Camera], size: int,
                          progress: Callable[[int, int], None] | None = None,
-                         return_images: bool = False
+                         return_images: bool = False, capacity: splat.Capacity | None = None
                          ) -> np.ndarray | tuple[np.ndarray, list[np.ndarray]]:
     """(n,) float64 contribution of every Gaussian over `cameras`, each shrunk (same field
     of view) so that its longer side is at most `size` px; with `return_images`, also the
     pass's (H, W, 3) float64 renders (black background), one per shrunk camera.
 
     With the scene's own cameras (an inside-out capture: a room seen from within) this is
-    the pass to use; an orbit from outside would see only the outside of the walls."""
+    the pass to use; an orbit from outside would see only the outside of the walls.
+    `capacity` (renderer buffers; None: estimated) changes no result, only which compiled
+    program runs."""
     shrunk = pass_cameras(scene, 0, size, cameras)
-    got = splat.contributions(scene, shrunk, progress=progress, return_images=return_images)
+    got = splat.contributions(scene, shrunk, progress=progress, return_images=return_images,
+                              capacity=capacity)
     if not return_images:
         return np.asarray(got, np.float64)
     return np.asarray(got[0], np.float64), [np.asarray(image, np.float64) for image in got[1]]
@@ -84,12 +87,14 @@ def _at_most(camera: Camera, size: int) -> Camera:
                   max(1, round(camera.height * scale)))
 
 
-def rig_psnr(scene: Scene, cameras: Sequence[Camera], references: Sequence[np.ndarray]) -> float:
+def rig_psnr(scene: Scene, cameras: Sequence[Camera], references: Sequence[np.ndarray],
+             capacity: splat.Capacity | None = None) -> float:
     """Mean over `cameras` of the PSNR (dB, black background) of `scene`'s renders against
     `references` (e.g. the full scene's images from `camera_contributions` on the same
-    cameras, rendered the same way); how `ReduceConfig.colour_choice` ranks its
-    candidates."""
-    _, images = splat.contributions(scene, cameras, return_images=True)
+    cameras, rendered the same way); how `ReduceConfig.colour_choice` and `prune_choice`
+    rank their candidates. One `capacity` for candidates of equal count lets them share
+    a compiled renderer (the result does not depend on it)."""
+    _, images = splat.contributions(scene, cameras, return_images=True, capacity=capacity)
     images = [np.asarray(image, np.float64) for image in images]
     scores = []
     for image, ref in zip(images, references):

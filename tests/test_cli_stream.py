@@ -13,7 +13,10 @@ from ghap_jax.io import read_scene
 
 
 def run(*argv):
-    return cli.main([str(a) for a in argv])
+    """The CLI; GHAP reductions here fix the pruning share (`--prune 0.02`): streaming is
+    the subject, and the share's choice is tested in test_cli.py and test_visibility.py."""
+    fixed = argv[0] == "reduce" and "--prune" not in argv and "--method" not in argv
+    return cli.main([str(a) for a in argv] + (["--prune", "0.02"] if fixed else []))
 
 
 def test_streamed_equals_in_memory_and_reports_the_same(tmp_path, capsys):

@@ -114,7 +114,8 @@ def test_ink_weight_and_area_opacity_rules_by_hand(scale, rule):
     log_s = rng.uniform(-7.5, -6.0, size=(10, 3)) + np.log(scale)
     scene = scene.replace(means=(scene.means * scale).astype(np.float32),
                           log_scales=log_s.astype(np.float32))
-    config = R.ReduceConfig(weight="ink", opacity=rule, partition=PartitionConfig(depth=0))
+    config = R.ReduceConfig(weight="ink", opacity=rule, partition=PartitionConfig(depth=0),
+                            prune=0.0)  # the merge by hand: every member kept
     out, _ = R.reduce(scene, count=2, config=config)
     s = np.exp(log_s)
     area = np.pi / 3 * (s[:, 0] * s[:, 1] + s[:, 0] * s[:, 2] + s[:, 1] * s[:, 2])

@@ -10,7 +10,7 @@ from pathlib import Path
 from ghap_jax.cli import _views, options
 from ghap_jax.cli._common import (UsageError, add_force, check_output, positive_int,
                                   read_scene)
-from ghap_jax.cli.reduce import reduce_scene
+from ghap_jax.cli.reduce import choice_fields, reduce_scene
 
 
 def add_parser(subparsers) -> None:
@@ -67,5 +67,6 @@ def run(args: argparse.Namespace) -> int:
                f"{args.batch} on {fields['train_views']} views)")
     return _views.write_refined(args, refined, out, t0, summary,
                                 input_count=info.input_count, output_count=info.output_count,
-                                pruned=getattr(info, "pruned", 0), method=args.method, reduce_seconds=round(t_reduce, 3),
+                                pruned=getattr(info, "pruned", 0), **choice_fields(info),
+                                method=args.method, reduce_seconds=round(t_reduce, 3),
                                 targets_seconds=round(t_targets, 3), **fields)

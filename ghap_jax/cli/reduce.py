@@ -39,6 +39,16 @@ def add_parser(subparsers) -> None:
     parser.set_defaults(run=run)
 
 
+def choice_fields(info) -> dict:
+    """The JSON report of what a GHAP reduction chose (`ReduceInfo.prune`,
+    `colour_weight`, `choice`); empty for the baselines' infos."""
+    if not hasattr(info, "choice"):
+        return {}
+    return {"prune": info.prune, "colour_weight": info.colour_weight,
+            "choice": [{"prune": f, "colour_weight": w, "psnr_pass": a, "psnr_held_out": b}
+                       for f, w, a, b in info.choice]}
+
+
 def reduce_scene(args: argparse.Namespace, scene, inp: Path, config, prune_cameras=None):
     """Reduce `scene` by the parsed --ratio/--count with a progress bar: (scene, info).
 
@@ -150,10 +160,8 @@ def method_report(info, config) -> tuple[dict, str]:
         "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
         "frobenius_unit": config.gmr.frobenius_unit,
         "colour": config.colour, "opacity": config.opacity, "weight": config.weight,
-        "prune": info.prune, "prune_choice": list(config.prune_choice), "pruned": info.pruned,
-        "colour_weight": info.colour_weight, "colour_choice": list(config.colour_choice),
-        "choice": [{"prune": f, "colour_weight": w, "psnr_pass": a, "psnr_held_out": b}
-                   for f, w, a, b in info.choice],
+        "prune_choice": list(config.prune_choice), "pruned": info.pruned,
+        "colour_choice": list(config.colour_choice), **choice_fields(info),
     }
     words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
              f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
