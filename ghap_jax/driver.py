@@ -253,7 +253,7 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
     measured = None if blocks is not None else measure(source, plan.count, config, progress,
                                                         seconds, prune_cameras)
     if measured is None:
-        candidates = [_Candidate(source, 0, config.prune,
+        candidates = [_Candidate(source, 0, 0.0,
                                  *_blocked(source, plan, config, allocation, blocks, seconds))]
         weights, views = (config.gmr.colour_weight,), 0
     else:
@@ -271,7 +271,7 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
     seconds["total"] = time.perf_counter() - t0
     return reduce_info(chosen.plan, stats, config, seconds)._replace(
         input_count=source.count, pruned=chosen.pruned, colour_weight=weight,
-        prune=chosen.fraction if measured is not None else 0.0, choice=scores)
+        prune=chosen.fraction, choice=scores)
 
 
 class _Pass(NamedTuple):
@@ -282,7 +282,7 @@ class _Pass(NamedTuple):
     rig: tuple | None    # (the pass's cameras, the full scene's images on them) when
     #                      there is a choice, else None
     held: tuple | None   # the same on `visibility.choice_cameras` when pruning shares
-    #                      are chosen from the data-free orbit, else None
+    #                      are chosen without given cameras, else None (`rig` serves)
 
 
 class _Candidate(NamedTuple):
@@ -325,7 +325,7 @@ def measure(source: Source, count: int, config: ReduceConfig, progress: Progress
     got = visibility.camera_contributions(scene, cams, config.prune_size, progress=report,
                                           return_images=choosing, capacity=capacity)
     hits, rig = (got[0], (cams, got[1])) if choosing else (got, None)
-    held = rig if choosing and cameras is not None else None
+    held = None
     if extra:
         later = None if progress is None else \
             (lambda done, _: progress(len(cams) + done, total))
@@ -395,9 +395,21 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink
     switched = dataclasses.replace(
         config, gmr=dataclasses.replace(config.gmr, colour_weight=max(weights)))
     total = len(weights) * sum(c.plan.num_blocks for c in candidates)
-    held = [] if measured.held is None or measured.held is measured.rig else measured.held[0]
+    held = measured.held or measured.rig
+    # every candidate has the same count: one renderer's buffers, sized on the first
+    # for both rigs, let one compiled program render them all (results do not change)
+    capacity = None
+
+    def score_on(scene: Scene, rig: tuple) -> float:
+        nonlocal capacity
+        t = time.perf_counter()
+        if capacity is None:
+            capacity = splat.estimate_capacity(scene, [*measured.rig[0], *held[0]])
+        got = visibility.rig_psnr(scene, *rig, capacity=capacity)
+        seconds["choose"] += time.perf_counter() - t
+        return got
+
     before, scores, finalists = 0, [], []
-    capacities = {"cameras": list(measured.rig[0]) + list(held)}
     for cand in candidates:
         best = None
         for weight in weights:
@@ -405,33 +417,20 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink
             stats = _solve_into(cand.source, got, cand.blocks, cand.plan, switched,
                                 _offset(progress, views, before, total), seconds, weight)
             before += cand.plan.num_blocks
-            score = _timed_psnr(got.scene, measured.rig, seconds, capacities)
+            score = score_on(got.scene, measured.rig)
             scores.append([cand.fraction, float(weight), round(score, 4), None])
             if best is None or score > best[0]:
                 best = (score, len(scores) - 1, cand, float(weight), got.scene, stats)
         finalists.append(best)
     if len(finalists) > 1:
         for final in finalists:
-            scores[final[1]][3] = round(_timed_psnr(final[4], measured.held, seconds,
-                                                    capacities), 4)
+            scores[final[1]][3] = round(score_on(final[4], held), 4)
         finalists.sort(key=lambda f: -scores[f[1]][3])  # stable: ties keep the first
     _, _, cand, weight, rows, stats = finalists[0]
     sink.begin(cand.plan.count)
     sink.append(rows)
     sink.finish()
     return cand, weight, stats, tuple(tuple(s) for s in scores)
-
-
-def _timed_psnr(scene: Scene, rig: tuple, seconds: dict, capacities: dict) -> float:
-    """`visibility.rig_psnr` on rig = (cameras, references), its time added to "choose";
-    the candidates (all of one count) share the renderer's buffers sized for the first,
-    on both rigs (`capacities`, filled here), so one program renders them all."""
-    t = time.perf_counter()
-    if "shared" not in capacities:
-        capacities["shared"] = splat.estimate_capacity(scene, capacities["cameras"])
-    score = visibility.rig_psnr(scene, *rig, capacity=capacities["shared"])
-    seconds["choose"] += time.perf_counter() - t
-    return score
 
 
 class _Discard:
