@@ -36,12 +36,13 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
     """(training rig kind, RefineConfig changes, use validation) of a variant named
     KIND[+MOD...]: KIND is "orbit", "sampled" (the default sampled rig) or "sampled" with
     suffixes "-lK" (K image sizes, `RigConfig.levels`), "-sLO" (smallest image size LO x
-    the resolution, `RigConfig.scale_range[0]`) and "-zHI" (widest framing HI,
-    `RigConfig.zoom_range[1]`); each MOD adds its changes: "geom"
-    trains geometry, "lr4" / "lr10" raise the appearance learning rates, "anchor" adds the
-    anchor penalty, "val" stops early on the validation rig (scored every 50 steps), "crop"
-    trains views larger than `resolution` on windows of that side (`RefineConfig.crop`), "b2"
-    averages two views' gradients per step (`RefineConfig.batch`)."""
+    the resolution, `RigConfig.scale_range[0]`), "-zHI" (widest framing HI,
+    `RigConfig.zoom_range[1]`) and "-t" (cameras spread evenly, `RigConfig.spread`); each
+    MOD adds its changes: "geom" trains geometry, "lr4" / "lr10" raise the appearance
+    learning rates, "anchor" adds the anchor penalty, "val" stops early on the validation
+    rig (scored every 50 steps), "crop" trains views larger than `resolution` on windows of
+    that side (`RefineConfig.crop`), "b2" averages two views' gradients per step
+    (`RefineConfig.batch`)."""
     from ghap_jax.refine import RefineConfig
 
     base = RefineConfig()
@@ -52,7 +53,8 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
                  "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50},
                  "crop": {"crop": resolution}, "b2": {"batch": 2}}
     kind, *mods = name.split("+")
-    if (not re.fullmatch(r"orbit|sampled(-l[1-9][0-9]*)?(-s[0-9.]+)?(-z[0-9.]+)?", kind)
+    rig_pattern = r"orbit|sampled(-l[1-9][0-9]*)?(-s[0-9.]+)?(-z[0-9.]+)?(-t)?"
+    if (not re.fullmatch(rig_pattern, kind)
             or any(m not in modifiers for m in mods)):
         raise ValueError(f"unknown variant {name!r}")
     changes: dict = {}
@@ -105,7 +107,8 @@ def rig_config(kind: str, resolution: int):
     return dataclasses.replace(
         base, levels=int(parts.get("l", base.levels)),
         scale_range=(float(parts.get("s", base.scale_range[0])), base.scale_range[1]),
-        zoom_range=(base.zoom_range[0], float(parts.get("z", base.zoom_range[1]))))
+        zoom_range=(base.zoom_range[0], float(parts.get("z", base.zoom_range[1]))),
+        spread="t" in parts or base.spread)
 
 
 def _rig_key(kind: str, resolution: int) -> str:
@@ -119,6 +122,8 @@ def _rig_key(kind: str, resolution: int) -> str:
         key += f"-s{cfg.scale_range[0]:g}"
     if cfg.zoom_range != base.zoom_range:
         key += f"-z{cfg.zoom_range[1]:g}"
+    if cfg.spread != base.spread:
+        key += "-t" if cfg.spread else "-r"
     return key
 
 

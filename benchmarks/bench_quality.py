@@ -70,15 +70,20 @@ def ghap_methods() -> dict[str, object]:
             base, gmr=dataclasses.replace(base.gmr, frobenius_unit=0.0)),
         "ghap-mean-cov": dataclasses.replace(
             base, gmr=dataclasses.replace(base.gmr, covariance_update="mean")),
-        "ghap-nearest": dataclasses.replace(base, colour="nearest", opacity="nearest"),
+        "ghap-nearest": dataclasses.replace(base, colour="nearest", opacity="nearest",
+                                            opacity_choice=()),
         "ghap-nearest-colour": dataclasses.replace(base, colour="nearest"),
-        "ghap-ink-opacity": dataclasses.replace(base, opacity="ink"),
-        "ghap-coverage-opacity": dataclasses.replace(base, opacity="coverage"),
-        "ghap-ink": dataclasses.replace(base, weight="ink", opacity="ink"),
+        "ghap-ink-opacity": dataclasses.replace(base, opacity="ink", opacity_choice=()),
+        # the default before the opacity rule was chosen (2026-12-20, eleventh session)
+        "ghap-graded-only": dataclasses.replace(base, opacity_choice=()),
+        "ghap-coverage-opacity": dataclasses.replace(base, opacity="coverage",
+                                                     opacity_choice=()),
+        "ghap-ink": dataclasses.replace(base, weight="ink", opacity="ink", opacity_choice=()),
         "ghap-reference": ReduceConfig.reference(),
         # the default before k-means++ starts and graded opacity (2026-12-16)
         "ghap-previous": dataclasses.replace(
-            base, opacity="union", gmr=dataclasses.replace(base.gmr, init="random")),
+            base, opacity="union", opacity_choice=(),
+            gmr=dataclasses.replace(base.gmr, init="random")),
     }
     return rows
 

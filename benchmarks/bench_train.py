@@ -102,7 +102,8 @@ def run_stage(stage: str, args: argparse.Namespace) -> dict:
         method = "ghap" if stage == "ghap" else stage
         config = train.dataclasses.replace(config, reduce=train.ReduceAt(
             step=half, ratio=args.ratio, method=method, seed=args.seed,
-            config=ReduceConfig(opacity=args.reduce_opacity, colour=args.reduce_colour),
+            config=ReduceConfig(opacity=args.reduce_opacity, colour=args.reduce_colour,
+                                opacity_choice=()),
             min_opacity=args.min_opacity, restart_lr=args.restart_lr))
         scene, state, hist = train.train(dataset, config, state=state, progress=_log(stage))
         detail = {"traces": hist.traces,

@@ -58,7 +58,8 @@ def ghap_methods() -> dict[str, Callable]:
 def config_method(spec: str) -> Callable:
     """fn(scene, count) for a method named "ghap:field=value,...": ReduceConfig fields, and
     GMRConfig fields as "gmr.field" (values parsed as float when they look like numbers),
-    e.g. "ghap:opacity=ink,weight=ink,gmr.cost=kl"."""
+    e.g. "ghap:opacity=ink,weight=ink,gmr.cost=kl"; a given opacity, share or colour
+    weight is fixed (no choice), as the CLI's options do."""
     from ghap_jax import ReduceConfig, reduce
 
     top, sub = {}, {}
@@ -69,6 +70,10 @@ def config_method(spec: str) -> Callable:
         except ValueError:
             pass
         (sub if key.startswith("gmr.") else top)[key.removeprefix("gmr.")] = value
+    fixed = {"opacity": "opacity_choice", "prune": "prune_choice"}
+    top.update({fixed[k]: () for k in list(top) if k in fixed})
+    if "colour_weight" in sub:
+        top["colour_choice"] = ()
     base = ReduceConfig()
     cfg = dataclasses.replace(base, gmr=dataclasses.replace(base.gmr, **sub), **top)
     return lambda scene, count: reduce(scene, count=count, config=cfg)[0]

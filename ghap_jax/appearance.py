@@ -16,6 +16,8 @@ from ghap_jax.scene import (LOG_SCALE_LIMIT, OPACITY_LOGIT_LIMIT, SH_C0, Scene,
                             covariances, opacities, scale_rotation_from_covariances)
 
 MAX_UNION_OPACITY = 0.99
+# Extras that carry alternative opacity logits out of the solve (`assemble(alternatives=)`).
+ALTERNATIVE = "_ghap_opacity_"
 
 
 def _stds(log_scales: jax.Array) -> jax.Array:
@@ -83,7 +85,8 @@ def clustering_weights(scene: Scene, weight: str, min_opacity: float = 0.0) -> j
 
 
 def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: str,
-             opacity: str, weight: str, min_variance: float) -> Scene:
+             opacity: str, weight: str, min_variance: float,
+             alternatives: tuple[str, ...] = ()) -> Scene:
     """The b * m merged Gaussians of b solved blocks whose rows are `rows`, in slot order.
 
     Args:
@@ -92,6 +95,9 @@ def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: s
       mask: (b, s) bool, the real slots.
       result: the blocks' `gmr.BlockResult`, leading axis b, m component slots each.
       colour, opacity, weight, min_variance: the rules (see `plan.ReduceConfig`).
+      alternatives: other opacity rules to compute as well, each into the extra
+        `ALTERNATIVE + rule` (logits), so that a caller can choose between the rules
+        without solving again (`plan.ReduceConfig.opacity_choice`).
 
     Returns:
       a Scene of b * m Gaussians (component j of block k at row k * m + j; unused slots
@@ -105,20 +111,17 @@ def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: s
     reduced = jax.tree_util.tree_map(lambda leaf: leaf[donor], rows)
     reduced = reduced.replace(means=result.means.reshape(-1, 3), log_scales=log_scales,
                               quats=quats)
-    if colour == "nearest" and opacity == "nearest":
+    if colour == "nearest" and opacity == "nearest" and not alternatives:
         return reduced
     # Cluster of every row as a slot index into b * m; padding goes to a dropped segment.
     slot = jnp.arange(num_blocks)[:, None] * m + result.assignment
     members = jnp.where(mask, slot, num_blocks * m).reshape(-1)
-    alpha = opacities(rows)
-    # Unused terms (the areas under the default rules) are dropped by XLA.
-    area = projected_areas(rows.log_scales)
-    merged_area = projected_areas(log_scales)
-    log_clear = jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY))
 
     def cluster_sum(values):
         return jax.ops.segment_sum(values, members, num_segments=num_blocks * m + 1)[:-1]
 
+    context = dict(rows=rows, result=result, members=members, log_scales=log_scales,
+                   cluster_sum=cluster_sum)
     if colour == "blend":
         w = clustering_weights(rows, weight)
         wsum = jnp.maximum(cluster_sum(w), 1e-30)
@@ -126,31 +129,54 @@ def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: s
         sh_rest = cluster_sum(w[:, None, None] * rows.sh_rest)
         reduced = reduced.replace(sh_dc=sh_dc, sh_rest=sh_rest / wsum[:, None, None])
     if opacity != "nearest":
-        merged = jnp.clip(-jnp.expm1(cluster_sum(log_clear)), 1e-12, MAX_UNION_OPACITY)
-        if opacity == "ink":
-            merged = jnp.clip(cluster_sum(alpha * area) / merged_area, 1e-12, merged)
-        if opacity == "graded":
-            # From ink for soft clusters to union for opaque ones, by the most opaque
-            # member: stacked translucent Gaussians add up (union), while spread soft ones
-            # keep their total ink; cross-sections, since merged surfels thicken.
-            section = cross_sections(rows.log_scales)
-            ink = jnp.minimum(cluster_sum(alpha * section) / cross_sections(log_scales),
-                              merged)
-            most = jax.ops.segment_max(alpha, members, num_segments=num_blocks * m + 1)[:-1]
-            most = jnp.clip(most, 0.0, 1.0)  # empty slots: -inf
-            merged = jnp.clip(most * merged + (1.0 - most) * ink, 1e-12, merged)
-        if opacity == "fit":
-            # the merged amplitude closest in L2 to the members' summed field, sum_i
-            # alpha_i G_i ~ alpha G_m (alpha_i <G_i, G_m> / <G_m, G_m>), at most the union
-            cluster = jnp.minimum(members, num_blocks * m - 1)
-            covs6 = gmr.to_sym6(result.covs.reshape(-1, 3, 3))
-            ratio = overlap_ratios(rows.means, gmr.to_sym6(covariances(rows)),
-                                   result.means.reshape(-1, 3)[cluster], covs6[cluster])
-            merged = jnp.clip(cluster_sum(alpha * ratio), 1e-12, merged)
-        if opacity == "coverage":
-            clear = cluster_sum(area * log_clear) / merged_area
-            merged = jnp.clip(-jnp.expm1(clear), 1e-12, merged)
-        logit = jnp.clip(jnp.log(merged) - jnp.log1p(-merged), -OPACITY_LOGIT_LIMIT,
-                         OPACITY_LOGIT_LIMIT)
-        reduced = reduced.replace(opacity_logits=logit)
+        reduced = reduced.replace(opacity_logits=merged_opacity_logits(opacity, **context))
+    if alternatives:
+        extras = dict(reduced.extras)
+        for rule in alternatives:
+            extras[ALTERNATIVE + rule] = merged_opacity_logits(rule, **context)
+        reduced = reduced.replace(extras=extras)
     return reduced
+
+
+def merged_opacity_logits(rule: str, *, rows: Scene, result: gmr.BlockResult,
+                          members: jax.Array, log_scales: jax.Array,
+                          cluster_sum) -> jax.Array:
+    """(b * m,) opacity logits of the merged Gaussians under `rule` (not "nearest").
+
+    Args:
+      rule: "union", "ink", "graded", "fit" or "coverage" (see `plan.ReduceConfig.opacity`).
+      rows: the blocks' Gaussians; members: (b * s,) every row's slot (padding: dropped).
+      result: the solved blocks; log_scales: (b * m, 3) the merged Gaussians' log scales.
+      cluster_sum: sums (b * s, ...) values over each slot's members.
+    """
+    alpha = opacities(rows)
+    union = jnp.clip(-jnp.expm1(cluster_sum(jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY)))),
+                     1e-12, MAX_UNION_OPACITY)
+    merged = union
+    if rule == "ink":
+        merged = jnp.clip(cluster_sum(alpha * projected_areas(rows.log_scales))
+                          / projected_areas(log_scales), 1e-12, union)
+    if rule == "graded":
+        # From ink for soft clusters to union for opaque ones, by the most opaque
+        # member: stacked translucent Gaussians add up (union), while spread soft ones
+        # keep their total ink; cross-sections, since merged surfels thicken.
+        ink = jnp.minimum(cluster_sum(alpha * cross_sections(rows.log_scales))
+                          / cross_sections(log_scales), union)
+        most = jax.ops.segment_max(alpha, members, num_segments=union.shape[0] + 1)[:-1]
+        most = jnp.clip(most, 0.0, 1.0)  # empty slots: -inf
+        merged = jnp.clip(most * union + (1.0 - most) * ink, 1e-12, union)
+    if rule == "fit":
+        # the merged amplitude closest in L2 to the members' summed field, sum_i
+        # alpha_i G_i ~ alpha G_m (alpha_i <G_i, G_m> / <G_m, G_m>), at most the union
+        cluster = jnp.minimum(members, union.shape[0] - 1)
+        covs6 = gmr.to_sym6(result.covs.reshape(-1, 3, 3))
+        ratio = overlap_ratios(rows.means, gmr.to_sym6(covariances(rows)),
+                               result.means.reshape(-1, 3)[cluster], covs6[cluster])
+        merged = jnp.clip(cluster_sum(alpha * ratio), 1e-12, union)
+    if rule == "coverage":
+        log_clear = jnp.log1p(-jnp.minimum(alpha, MAX_UNION_OPACITY))
+        clear = cluster_sum(projected_areas(rows.log_scales) * log_clear) \
+            / projected_areas(log_scales)
+        merged = jnp.clip(-jnp.expm1(clear), 1e-12, union)
+    return jnp.clip(jnp.log(merged) - jnp.log1p(-merged), -OPACITY_LOGIT_LIMIT,
+                    OPACITY_LOGIT_LIMIT)

@@ -28,7 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ghap_jax import allocation as quota_rules
-from ghap_jax import partition, splat, visibility
+from ghap_jax import appearance, partition, splat, visibility
 from ghap_jax.cameras import Camera
 from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
@@ -83,8 +83,10 @@ class ReduceInfo(NamedTuple):
       prune: the pruning share used (chosen from `ReduceConfig.prune_choice`, else
         `prune`); 0 when the pass did not run.
       choice: every candidate the choices scored, in the order solved, as (pruning
-        share, colour weight, mean PSNR in dB on the pass's cameras, on the held-out rig
-        or None; see `driver._solve_choosing`); empty without a choice.
+        share, colour weight, opacity rule, mean PSNR in dB on the pass's cameras, on the
+        held-out rig or None; see `driver._solve_choosing`); empty without a choice.
+      opacity: the opacity rule of the output (chosen from `ReduceConfig.opacity_choice`,
+        else `opacity`).
     """
 
     input_count: int
@@ -103,6 +105,7 @@ class ReduceInfo(NamedTuple):
     colour_weight: float = 0.0
     prune: float = 0.0
     choice: tuple = ()
+    opacity: str = ""
 
 
 class FileReduceInfo(NamedTuple):
@@ -261,17 +264,18 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
         weights, views = config.colour_weights, measured.views
     if hasattr(source, "release_means"):
         source.release_means()
-    if len(candidates) * len(weights) == 1:
-        chosen, weight, scores = candidates[0], weights[0], ()
+    rules = config.opacity_rules if measured is not None else (config.opacity,)
+    if len(candidates) * len(weights) * len(rules) == 1:
+        chosen, weight, rule, scores = candidates[0], weights[0], config.opacity, ()
         stats = _solve_into(chosen.source, sink, chosen.blocks, chosen.plan, config,
                             _offset(progress, views, 0, chosen.plan.num_blocks), seconds)
     else:
-        chosen, weight, stats, scores = _solve_choosing(candidates, weights, sink, config,
-                                                        progress, views, seconds, measured)
+        chosen, weight, rule, stats, scores = _solve_choosing(
+            candidates, weights, rules, sink, config, progress, views, seconds, measured)
     seconds["total"] = time.perf_counter() - t0
     return reduce_info(chosen.plan, stats, config, seconds)._replace(
         input_count=source.count, pruned=chosen.pruned, colour_weight=weight,
-        prune=chosen.fraction, choice=scores)
+        prune=chosen.fraction, choice=scores, opacity=rule)
 
 
 class _Pass(NamedTuple):
@@ -315,9 +319,10 @@ def measure(source: Source, count: int, config: ReduceConfig, progress: Progress
     t = time.perf_counter()
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))
     cams = visibility.pass_cameras(scene, config.prune_views, config.prune_size, cameras)
-    choosing = len(config.prune_fractions) * len(config.colour_weights) > 1
+    stage2 = len(config.prune_fractions) * len(config.opacity_rules) > 1
+    choosing = stage2 or len(config.colour_weights) > 1
     extra = visibility.choice_cameras(scene, config.choice_views, config.prune_size) \
-        if len(config.prune_fractions) > 1 and cameras is None else []
+        if stage2 and cameras is None else []
     total = len(cams) + len(extra)
     report = None if progress is None else (lambda done, _: progress(done, total))
     # one renderer for both rigs (buffers sized for either; the results do not change)
@@ -374,22 +379,25 @@ def _blocked(source: Source, plan: Plan, config: ReduceConfig, allocation: Alloc
     return plan, blocks
 
 
-def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink: Sink,
-                    config: ReduceConfig, progress: Progress | None, views: int,
-                    seconds: dict, measured: _Pass
-                    ) -> tuple[_Candidate, float, BlockStats, tuple]:
+def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float],
+                    rules: Sequence[str], sink: Sink, config: ReduceConfig,
+                    progress: Progress | None, views: int, seconds: dict, measured: _Pass
+                    ) -> tuple[_Candidate, float, str, BlockStats, tuple]:
     """Solve every candidate once per colour weight and put the best into `sink`.
 
-    Two stages, each by the mean PSNR of the renders against the full scene's (ties: the
-    first): per pruning share, the colour weight is chosen on the pass's own cameras;
-    between the shares' winners, on a rig the pass did not see (`measured.held`): the
-    Gaussians a share drops are by construction those that matter least on the pass's
-    cameras, so those cameras would always favour dropping more. With given cameras
-    (no data-free rig fits an inside-out capture) both stages use them.
+    Every solve also yields the merged opacities of each rule of `rules` (the first is
+    `config.opacity`; `appearance.assemble(alternatives=)`). Two stages, each by the
+    mean PSNR of the renders against the full scene's (ties: the first): per (pruning
+    share, opacity rule), the colour weight is chosen on the pass's own cameras; between
+    those winners, on a rig the pass did not see (`measured.held`). The Gaussians a share
+    drops are by construction those that matter least on the pass's cameras, so those
+    cameras would always favour dropping more; and their whole-scene views at one small
+    size favour the opacity that looks right from afar. With given cameras (no data-free
+    rig fits an inside-out capture) both stages use them.
 
-    Returns the chosen candidate, its weight and stats, and every candidate as (pruning
-    share, colour weight, PSNR on the pass's cameras, PSNR on the held-out rig or None
-    where it was not rendered there)."""
+    Returns the chosen candidate, its weight, opacity rule and stats, and every
+    candidate as (pruning share, colour weight, opacity rule, PSNR on the pass's cameras,
+    PSNR on the held-out rig or None where it was not rendered there)."""
     seconds["choose"] = 0.0
     # The term on for every candidate (its weight traced): one program solves them all.
     switched = dataclasses.replace(
@@ -409,28 +417,42 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float], sink
         seconds["choose"] += time.perf_counter() - t
         return got
 
-    before, scores, finalists = 0, [], []
+    before, scores, best = 0, [], {}
     for cand in candidates:
-        best = None
         for weight in weights:
             got = MemorySink()
             stats = _solve_into(cand.source, got, cand.blocks, cand.plan, switched,
-                                _offset(progress, views, before, total), seconds, weight)
+                                _offset(progress, views, before, total), seconds, weight,
+                                alternatives=tuple(rules[1:]))
             before += cand.plan.num_blocks
-            score = score_on(got.scene, measured.rig)
-            scores.append([cand.fraction, float(weight), round(score, 4), None])
-            if best is None or score > best[0]:
-                best = (score, len(scores) - 1, cand, float(weight), got.scene, stats)
-        finalists.append(best)
+            for rule, scene in with_opacities(got.scene, rules).items():
+                score = score_on(scene, measured.rig)
+                scores.append([cand.fraction, float(weight), rule, round(score, 4), None])
+                key = (cand.fraction, rule)
+                if key not in best or score > best[key][0]:
+                    best[key] = (score, len(scores) - 1, cand, float(weight), rule, scene,
+                                 stats)
+    finalists = list(best.values())
     if len(finalists) > 1:
         for final in finalists:
-            scores[final[1]][3] = round(score_on(final[4], held), 4)
-        finalists.sort(key=lambda f: -scores[f[1]][3])  # stable: ties keep the first
-    _, _, cand, weight, rows, stats = finalists[0]
+            scores[final[1]][4] = round(score_on(final[5], held), 4)
+        finalists.sort(key=lambda f: -scores[f[1]][4])  # stable: ties keep the first
+    _, _, cand, weight, rule, rows, stats = finalists[0]
     sink.begin(cand.plan.count)
     sink.append(rows)
     sink.finish()
-    return cand, weight, stats, tuple(tuple(s) for s in scores)
+    return cand, weight, rule, stats, tuple(tuple(s) for s in scores)
+
+
+def with_opacities(scene: Scene, rules: Sequence[str]) -> dict[str, Scene]:
+    """{rule: `scene` with that rule's opacities}: the first rule's are the scene's own,
+    the others' the extras `appearance.assemble(alternatives=)` left (then removed)."""
+    keys = [appearance.ALTERNATIVE + rule for rule in rules[1:]]
+    plain = scene.replace(extras={k: v for k, v in scene.extras.items() if k not in keys})
+    out = {rules[0]: plain}
+    for rule, key in zip(rules[1:], keys):
+        out[rule] = plain.replace(opacity_logits=scene.extras[key])
+    return out
 
 
 class _Discard:
@@ -475,18 +497,20 @@ def error_quotas(source: Source, blocks: partition.Blocks, plan: Plan,
 
 def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan,
                 config: ReduceConfig, progress: Progress | None, seconds: dict,
-                colour_weight: float | None = None) -> BlockStats:
+                colour_weight: float | None = None,
+                alternatives: tuple[str, ...] = ()) -> BlockStats:
     """Solve every block of `plan` in batches into `sink`; returns the blocks' stats.
 
     The colour weight (`colour_weight`, else `config.gmr.colour_weight`; read when the
     latter is > 0) is a traced argument of the batch program, so every weight > 0 shares
-    one compiled program.
+    one compiled program. `alternatives`: opacity rules whose logits the rows also carry
+    as extras (`appearance.assemble`).
     """
     place = _placement(config.shard)
     num_blocks, m = plan.num_blocks, plan.components
     b = batch_blocks(config, num_blocks, place.devices)
     keys = np.asarray(_block_keys(config.seed, num_blocks))
-    settings = config.solve_settings
+    settings = config.solve_settings._replace(alternatives=alternatives)
     if settings.gmr.colour_weight > 0:  # on, at the traced weight
         settings = settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
     weight = np.float32(config.gmr.colour_weight if colour_weight is None else colour_weight)

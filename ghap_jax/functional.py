@@ -167,7 +167,8 @@ def reduce_rows(rows: Scene, mask: jax.Array, quotas: jax.Array, keys: jax.Array
     result, filled = jax.vmap(finish)(frames, states)
     reduced = appearance.assemble(rows, mask, result, colour=settings.colour,
                                   opacity=settings.opacity, weight=settings.weight,
-                                  min_variance=settings.min_variance)
+                                  min_variance=settings.min_variance,
+                                  alternatives=settings.alternatives)
     return reduced, BlockStats(result.iterations, result.objective, result.reseeded, filled)
 
 

@@ -97,6 +97,14 @@ class ReduceConfig:
         `prune`, which must be one of the shares otherwise (0 turns the pass and both
         choices off). A larger share suits SH-3 at 5% and costs the biker's close-ups
         (benchmarks/RESULTS.md, "Tenth session").
+      opacity_choice: opacity rules to choose from when the pass runs and this holds two
+        or more: the first is `opacity`, the others are computed from the same solve
+        (`appearance.assemble(alternatives=)`: no extra solve), and the rule is chosen
+        with the share, on the rig the pass did not see. Ink suits scenes of soft
+        Gaussians seen close (SH-3: +0.3 to +0.4 dB at 10-20%), graded opaque surfaces
+        seen from afar (ink costs the biker 0.6-1.9 dB); the pass's own whole-scene
+        views favour graded on both (benchmarks/RESULTS.md, "Eleventh session"). Empty:
+        always `opacity`. "nearest" cannot be chosen.
       prune_views, prune_size: the contribution pass's orbit rig; given cameras
         (`driver.run(prune_cameras=...)`, `compact --cameras`) are shrunk to at most
         `prune_size` px on their longer side instead.
@@ -126,6 +134,7 @@ class ReduceConfig:
     colour_choice: tuple[float, ...] = (0.0, 0.25)
     prune_choice: tuple[float, ...] = (0.02, 0.05)
     choice_views: int = 16
+    opacity_choice: tuple[str, ...] = ("graded", "ink")
 
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
@@ -154,6 +163,15 @@ class ReduceConfig:
             raise ValueError(f"prune={self.prune} would be ignored: prune_choice "
                              f"{self.prune_choice} chooses the share; pass prune_choice=() "
                              f"to fix it")
+        if any(r not in OPACITY_RULES or r == "nearest" for r in self.opacity_choice):
+            raise ValueError(f"opacity_choice must hold rules of "
+                             f"{', '.join(repr(r) for r in OPACITY_RULES if r != 'nearest')}, got "
+                             f"{self.opacity_choice}")
+        if self.prune > 0 and len(self.opacity_choice) > 1 \
+                and self.opacity != self.opacity_choice[0]:
+            raise ValueError(f"opacity={self.opacity!r} would be ignored: opacity_choice "
+                             f"{self.opacity_choice} chooses the rule (its first is the "
+                             f"default); pass opacity_choice=() to fix it")
         if self.choice_views < 1:
             raise ValueError(f"choice_views must be positive, got {self.choice_views}")
         if self.prune_views < 1 or self.prune_size < 8:
@@ -169,7 +187,7 @@ class ReduceConfig:
                                      init="random", stop_on_cycle=False),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
                    colour="nearest", opacity="nearest", min_variance=1e-6, prune=0.0,
-                   colour_choice=(), prune_choice=())
+                   colour_choice=(), prune_choice=(), opacity_choice=())
         return dataclasses.replace(base, **changes)
 
     @property
@@ -182,6 +200,12 @@ class ReduceConfig:
         """The colour weights a reduction with the pass tries (`colour_choice`, else
         `gmr.colour_weight`)."""
         return self.colour_choice if len(self.colour_choice) > 1 else (self.gmr.colour_weight,)
+
+    @property
+    def opacity_rules(self) -> tuple[str, ...]:
+        """The opacity rules a reduction with the pass tries (`opacity_choice`, else
+        `opacity`); the first is `opacity`."""
+        return self.opacity_choice if len(self.opacity_choice) > 1 else (self.opacity,)
 
     @property
     def solve_settings(self) -> "SolveSettings":
@@ -201,6 +225,7 @@ class SolveSettings(NamedTuple):
     opacity: str
     weight: str
     min_variance: float
+    alternatives: tuple[str, ...] = ()  # opacity rules computed beside `opacity`
 
 
 def target_count(n: int, ratio: float | None, count: int | None) -> int:

@@ -49,6 +49,10 @@ class RigConfig:
       quantile: quantile of the centre distances that defines the robust radius.
       margin: the robust radius is enlarged by this factor when the whole scene is framed.
       up: world direction shown upwards (3DGS scans are usually y-down, hence -y).
+      spread: spread the cameras evenly instead of independently at random: directions
+        on a randomly rotated Fibonacci sphere, close-up targets one per cell of a
+        balanced KD split of the Gaussians (each cell holds as many), so a draw of a few
+        dozen views neither leaves parts of the scene unseen nor piles up on others.
     """
 
     resolution: int = 256
@@ -59,6 +63,7 @@ class RigConfig:
     quantile: float = 0.95
     margin: float = 1.1
     up: tuple[float, float, float] = (0.0, -1.0, 0.0)
+    spread: bool = False
 
     def __post_init__(self) -> None:
         if self.resolution < 8 or self.levels < 1:
@@ -92,6 +97,42 @@ def _directions(rng: np.random.Generator, n: int) -> np.ndarray:
     azim = 2.0 * math.pi * _stratified(rng, n)
     s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
     return np.stack([s * np.cos(azim), s * np.sin(azim), z], axis=1)
+
+
+def _fibonacci_directions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 3) unit vectors on a Fibonacci sphere (even spacing), randomly rotated, in random
+    order."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / max(n, 1)
+    azim = math.pi * (3.0 - math.sqrt(5.0)) * i
+    s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    v = np.stack([s * np.cos(azim), s * np.sin(azim), z], axis=1)
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))  # a uniformly random rotation or reflection
+    return rng.permutation(v @ q.T)
+
+
+def balanced_cells(points: np.ndarray, n: int) -> list[np.ndarray]:
+    """`n` index arrays splitting `points` (m, 3) by recursive cuts across the longest
+    axis, each cell holding m / n points (+-1); empty cells where m < n."""
+    def split(idx: np.ndarray, k: int) -> list[np.ndarray]:
+        if k == 1:
+            return [idx]
+        if len(idx) == 0:
+            return [idx] * k
+        axis = int(np.argmax(np.ptp(points[idx], axis=0)))
+        order = idx[np.argsort(points[idx, axis], kind="stable")]
+        cut = int(round(len(idx) * (k // 2) / k))
+        return split(order[:cut], k // 2) + split(order[cut:], k - k // 2)
+    return split(np.arange(len(points)), n)
+
+
+def _spread_targets(rng: np.random.Generator, points: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) points of `points`: one drawn from each balanced cell, in random order."""
+    cells = [c for c in balanced_cells(points, n) if len(c)]
+    picks = [c[rng.integers(len(c))] for c in cells]
+    picks += list(rng.integers(len(points), size=n - len(picks)))  # fewer points than n
+    return points[rng.permutation(np.asarray(picks, int))]
 
 
 def _framed_camera(target: np.ndarray, direction: np.ndarray, radius: float, guard: float,
@@ -128,20 +169,21 @@ def sample_rig(scene_or_means: Any, n: int, config: RigConfig = RigConfig(),
     means = np.asarray(getattr(scene_or_means, "means", scene_or_means), np.float64)
     centre, r_fill, r_guard = robust_centre_extent(means, config.quantile)
     rng = np.random.default_rng(seed)
-    dirs = _directions(rng, n)
+    dirs = (_fibonacci_directions if config.spread else _directions)(rng, n)
     lo, hi = config.fov_range_deg
     fovs = lo + (hi - lo) * _stratified(rng, n)
     zlo, zhi = config.zoom_range
     zooms = np.exp(np.log(zlo) + (np.log(zhi) - np.log(zlo)) * _stratified(rng, n))
     sizes = _size_sequence(rng, config.sizes(), n)
     finite = means[np.all(np.isfinite(means), axis=1)]
+    spread = _spread_targets(rng, finite, n) if config.spread else None
     cams = []
-    for d, fov, zoom, side in zip(dirs, fovs, zooms, sizes):
+    for i, (d, fov, zoom, side) in enumerate(zip(dirs, fovs, zooms, sizes)):
         radius = zoom * r_fill * (config.margin if zoom >= 1.0 else 1.0)
         if zoom >= 0.999:
             target, guard = centre, r_guard
         else:  # a close-up of one part, seen from outside the scene's centre
-            target = finite[rng.integers(len(finite))]
+            target = spread[i] if config.spread else finite[rng.integers(len(finite))]
             out = target - centre
             norm = np.linalg.norm(out)
             if norm > 1e-9 * r_fill:

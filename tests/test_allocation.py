@@ -111,12 +111,12 @@ def test_fit_opacity_hand_computed():
     # diag(2, 1, 1) (moment matching); each member's ratio 2^1.5 |I + S_m|^-.5 exp(-(1/3)/2)
     # = 2^1.5 / sqrt(12) exp(-1/6), so alpha = 0.4 x that = 0.276 (below the union, 0.36)
     scene = _scene([[-1.0, 0, 0], [1.0, 0, 0]], [1.0, 1.0], [0.2, 0.2])
-    out, _ = gj.reduce(scene, count=1, config=gj.ReduceConfig(opacity="fit"))
+    out, _ = gj.reduce(scene, count=1, config=gj.ReduceConfig(opacity="fit", opacity_choice=()))
     expected = 0.4 * 2 ** 1.5 / np.sqrt(12.0) * np.exp(-1 / 6)
     np.testing.assert_allclose(np.asarray(gj.opacities(out)), [expected], rtol=1e-4)
     # stacked: the fit (0.4) is capped at the union, 1 - 0.8^2 = 0.36
     stacked = _scene([[0.0, 0, 0], [0.0, 0, 0]], [1.0, 1.0], [0.2, 0.2])
-    out, _ = gj.reduce(stacked, count=1, config=gj.ReduceConfig(opacity="fit"))
+    out, _ = gj.reduce(stacked, count=1, config=gj.ReduceConfig(opacity="fit", opacity_choice=()))
     np.testing.assert_allclose(np.asarray(gj.opacities(out)), [0.36], rtol=1e-4)
 
 

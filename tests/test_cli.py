@@ -63,14 +63,21 @@ def test_reduce_prune_option(tmp_path, capsys):
     assert run("reduce", SH3, out, "--ratio", 0.1, "--json") == 0
     report = json.loads(capsys.readouterr().out)
     assert report["prune"] in report["prune_choice"] == [0.02, 0.05]
-    assert 0 < report["pruned"] < 9_080 - 908 and len(report["choice"]) == 4
+    assert 0 < report["pruned"] < 9_080 - 908 and len(report["choice"]) == 8
+    assert report["opacity_choice"] == ["graded", "ink"]
     finalists = [c for c in report["choice"] if c["psnr_held_out"] is not None]
-    best = max(finalists, key=lambda c: c["psnr_held_out"])  # the share: on the held rig
-    assert (best["prune"], best["colour_weight"]) == (report["prune"], report["colour_weight"])
+    assert len(finalists) == 4  # one colour weight per (share, opacity rule)
+    best = max(finalists, key=lambda c: c["psnr_held_out"])  # share and rule: held rig
+    keys = ("prune", "colour_weight", "opacity")
+    assert [best[k] for k in keys] == [report[k] for k in keys]
     assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--prune", 0.05, "--force") == 0
     report = json.loads(capsys.readouterr().out)  # a share given: no choice of shares
     assert report["prune"] == 0.05 and report["prune_choice"] == []
-    assert [c["prune"] for c in report["choice"]] == [0.05, 0.05]
+    assert [c["prune"] for c in report["choice"]] == [0.05] * 4
+    assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--opacity", "ink", "--force") == 0
+    report = json.loads(capsys.readouterr().out)  # a rule given: no choice of rules
+    assert report["opacity"] == "ink" and report["opacity_choice"] == []
+    assert {c["opacity"] for c in report["choice"]} == {"ink"} and len(report["choice"]) == 4
     assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--prune", 0, "--force") == 0
     report = json.loads(capsys.readouterr().out)
     assert (report["prune"], report["pruned"], report["output_count"]) == (0.0, 0, 908)

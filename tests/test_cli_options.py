@@ -47,8 +47,10 @@ def test_each_ghap_flag_sets_exactly_its_field(opt):
     assert got[opt.field] == value and got[opt.field] != default[opt.field]
     changed = {k for k in default if got[k] != default[k]}
     # --appearance sets colour and opacity; --block-size clears an explicit depth; a
-    # --colour-weight or --prune given replaces the automatic choice between values
-    allowed = {"--appearance": {"colour", "opacity"},
+    # --colour-weight, --prune or --opacity given (or the nearest appearance) replaces
+    # the automatic choice between values
+    allowed = {"--appearance": {"colour", "opacity", "opacity_choice"},
+               "--opacity": {"opacity", "opacity_choice"},
                "--colour-weight": {"gmr.colour_weight", "colour_choice"},
                "--prune": {"prune", "prune_choice"}}.get(opt.flag, {opt.field})
     assert changed == allowed

@@ -49,9 +49,10 @@ def test_compact_json(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["input_count"] == 45_624 and report["output_count"] == 2000
     assert 0 < report["pruned"] < 45_624 - 2000  # the default drops the unseen first
-    chosen = (report["prune"], report["colour_weight"])  # and says what it chose
-    assert chosen in {(c["prune"], c["colour_weight"]) for c in report["choice"]}
-    assert len(report["choice"]) == 4
+    keys = ("prune", "colour_weight", "opacity")  # and says what it chose
+    assert tuple(report[k] for k in keys) in {tuple(c[k] for k in keys)
+                                              for c in report["choice"]}
+    assert len(report["choice"]) == 8
     for key in ("reduce_seconds", "refine_seconds", "targets_seconds", "before", "after"):
         assert key in report
     assert {"psnr", "psnr_masked", "ssim", "lpips"} <= set(report["after"])

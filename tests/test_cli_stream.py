@@ -13,10 +13,12 @@ from ghap_jax.io import read_scene
 
 
 def run(*argv):
-    """The CLI; GHAP reductions here fix the pruning share (`--prune 0.02`): streaming is
-    the subject, and the share's choice is tested in test_cli.py and test_visibility.py."""
+    """The CLI; GHAP reductions here fix the pruning share and the opacity rule (`--prune
+    0.02 --opacity graded`): streaming is the subject, and those choices are tested in
+    test_cli.py and test_visibility.py."""
     fixed = argv[0] == "reduce" and "--prune" not in argv and "--method" not in argv
-    return cli.main([str(a) for a in argv] + (["--prune", "0.02"] if fixed else []))
+    extra = ["--prune", "0.02"] + ([] if "--opacity" in argv else ["--opacity", "graded"])
+    return cli.main([str(a) for a in argv] + (extra if fixed else []))
 
 
 def test_streamed_equals_in_memory_and_reports_the_same(tmp_path, capsys):

@@ -89,6 +89,7 @@ def test_default_with_its_choices_on_hostile_values():
     assert reduced.count == N // 10 and _finite(reduced) and info.pruned > 0
     assert info.colour_weight in ReduceConfig().colour_choice and "choose" in info.seconds
     assert info.prune in ReduceConfig().prune_choice and len(info.choice) >= 2
+    assert info.opacity in ReduceConfig().opacity_choice
 
 
 def test_repairs_are_the_documented_ones():

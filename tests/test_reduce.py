@@ -148,6 +148,35 @@ def test_ink_weight_and_area_opacity_rules_by_hand(scale, rule):
         assert expected < union
 
 
+@pytest.mark.parametrize("primary", ["graded", "union"])
+def test_alternative_opacities_equal_each_rule_solved_alone(primary):
+    """`opacity_choice`'s alternatives come out of the same solve as extras: each equals
+    the opacity of a solve with that rule, and nothing else changes."""
+    from ghap_jax import appearance, functional
+    import jax
+
+    scene, *_ = _two_clusters()
+    log_s = np.random.default_rng(1).uniform(-7.5, -6.0, size=(10, 3))  # ink below union
+    scene = scene.replace(log_scales=log_s.astype(np.float32))
+    settings = R.ReduceConfig(opacity=primary, opacity_choice=()).solve_settings
+    args = (scene, np.ones((1, 10), bool), np.array([2], np.int32),
+            np.asarray(jax.random.split(jax.random.PRNGKey(3), 1)))
+    rules = ("ink", "union", "coverage", "fit", "graded")
+    both, _ = functional.reduce_rows_jit(*args, m=2, settings=settings._replace(
+        alternatives=rules))
+    alone, _ = functional.reduce_rows_jit(*args, m=2, settings=settings)
+    np.testing.assert_array_equal(np.asarray(both.opacity_logits),
+                                  np.asarray(alone.opacity_logits))
+    np.testing.assert_array_equal(np.asarray(both.means), np.asarray(alone.means))
+    for rule in rules:
+        solo, _ = functional.reduce_rows_jit(*args, m=2, settings=settings._replace(
+            opacity=rule))
+        np.testing.assert_allclose(np.asarray(both.extras[appearance.ALTERNATIVE + rule]),
+                                   np.asarray(solo.opacity_logits), rtol=1e-6, atol=1e-6)
+    assert np.unique(np.round([np.asarray(both.extras[appearance.ALTERNATIVE + r])[0]
+                               for r in rules], 4)).size >= 4  # the rules differ here
+
+
 def test_unknown_weight_and_opacity_rules_are_rejected():
     with pytest.raises(ValueError, match="weight must be"):
         R.ReduceConfig(weight="area")
@@ -158,7 +187,7 @@ def test_unknown_weight_and_opacity_rules_are_rejected():
 def test_nearest_copies_donor_appearance_and_extras():
     scene, alpha, sh_dc, _ = _two_clusters()
     config = R.ReduceConfig(partition=PartitionConfig(depth=0), colour="nearest",
-                            opacity="nearest")
+                            opacity="nearest", opacity_choice=())
     out, _ = R.reduce(scene, count=2, config=config)
     for j in range(2):
         donor = int(out.extras["tag"][j])

@@ -3,6 +3,7 @@ INRIA output folders, inside-out captures."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -90,6 +91,60 @@ def test_sampled_rig_whole_scene_views_look_at_the_centre():
         # the enlarged robust sphere fills the frame: distance = 1.1 r / sin(fov / 2)
         half = math.radians(_fov_deg(cam)) / 2
         assert p[2] == pytest.approx(1.1 * r_fill / math.sin(half), rel=1e-4)
+
+
+def test_balanced_cells_split_evenly_across_the_longest_axis():
+    # points on a line: cells are runs of consecutive points, sizes m / n (+-1)
+    line = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], 1)
+    cells = rigs.balanced_cells(line[::-1].copy(), 3)
+    got = sorted(sorted((9 - c).tolist()) for c in cells)  # back to positions on the line
+    assert got == [[0, 1, 2], [3, 4, 5, 6], [7, 8, 9]]
+    means = _ball(999, seed=4)
+    cells = rigs.balanced_cells(means, 48)
+    assert len(cells) == 48 and {len(c) for c in cells} <= {20, 21}
+    assert np.array_equal(np.sort(np.concatenate(cells)), np.arange(999))
+    assert sum(len(c) == 0 for c in rigs.balanced_cells(means[:5], 8)) == 3
+
+
+def test_spread_rig_sees_every_part_and_every_direction():
+    # a scene that is one dense clump beside a sparse one: random close-up targets pile up
+    # on the clump, spread targets fall one per balanced cell
+    rng = np.random.default_rng(5)
+    means = np.concatenate([rng.normal(size=(3600, 3)) * 0.3,
+                            rng.normal(size=(400, 3)) * 2.0 + [8.0, 0.0, 0.0]])
+    n = 40
+    cfg = rigs.RigConfig(resolution=64, zoom_range=(0.15, 0.5), spread=True)
+    cells = rigs.balanced_cells(means, n)
+    owner = np.empty(len(means), int)
+    for k, c in enumerate(cells):
+        owner[c] = k
+
+    def targets(rig):
+        # a close-up's target projects to the image centre: the Gaussian nearest the ray
+        hit = []
+        for cam in rig:
+            p = means @ np.asarray(cam.R, np.float64).T + np.asarray(cam.t, np.float64)
+            off = np.hypot(p[:, 0] / p[:, 2], p[:, 1] / p[:, 2])
+            hit.append(int(np.argmin(np.where(p[:, 2] > 0, off, np.inf))))
+        return np.array(hit)
+
+    for seed in (0, 1, 2):
+        spread = rigs.sample_rig(means, n, cfg, seed=seed)
+        assert len(set(owner[targets(spread)])) == n  # one target in every cell
+        # whole-scene views: Fibonacci directions, no two closer than half the spacing
+        # of n evenly spread points (independent draws come much closer)
+        whole = dataclasses.replace(cfg, zoom_range=(1.0, 1.0))
+        centre = C.robust_centre_extent(means, cfg.quantile)[0]
+        for spread_dirs in (True, False):
+            rig = rigs.sample_rig(means, n, dataclasses.replace(whole, spread=spread_dirs),
+                                  seed=seed)
+            dirs = np.stack([np.asarray(c.centre) for c in rig]) - centre
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            angle = np.degrees(np.arccos(np.clip((dirs @ dirs.T - 2 * np.eye(n)).max(), -1, 1)))
+            spacing = np.degrees(math.sqrt(4 * math.pi / n))
+            assert (angle > 0.5 * spacing) if spread_dirs else (angle < 0.5 * spacing)
+    plain = rigs.sample_rig(means, n, dataclasses.replace(cfg, spread=False), seed=0)
+    assert len(set(owner[targets(plain)])) < n  # independent draws repeat cells
 
 
 def test_cross_family_rig_is_another_family_and_shares_no_camera():

@@ -17,9 +17,9 @@ from ghap_jax.gmr import GMRConfig
 from ghap_jax.io import SceneFormatError, load_scene, read_scene, write_ply, write_scene
 from ghap_jax.scene import take
 
-# the pass and the colour choice on, one pruning share (the share's choice is tested in
-# test_visibility.py; streaming does not change it)
-SMALL_BATCHES = ReduceConfig(batch_size=48, prune_choice=())
+# the pass and the colour choice on, one pruning share and opacity rule (those choices are
+# tested in test_visibility.py; streaming does not change them)
+SMALL_BATCHES = ReduceConfig(batch_size=48, prune_choice=(), opacity_choice=())
 
 
 def _config(cost: str, base: ReduceConfig = SMALL_BATCHES) -> ReduceConfig:

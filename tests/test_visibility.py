@@ -1,6 +1,7 @@
 """Dropping negligible Gaussians before merging (ghap_jax.visibility, ReduceConfig.prune)."""
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -66,9 +67,9 @@ def sh3():
 
 def test_pruned_reduction_is_ghap_of_the_kept_gaussians(sh3):
     """With pruning, reduce = prune=0 GHAP of exactly the Gaussians the pass keeps (one
-    colour weight here: the choice between weights has its own test below)."""
+    colour weight, share and opacity rule here: the choice has its own test below)."""
     config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64,
-                                 colour_choice=(), prune_choice=())
+                                 colour_choice=(), prune_choice=(), opacity_choice=())
     count = 900
     hits = visibility.orbit_contributions(sh3, 4, 64)
     drop = visibility.droppable(hits, config.prune, keep_at_least=count)
@@ -184,15 +185,17 @@ def _psnr_on(scene, cams, full) -> float:
 
 def test_the_choices_keep_the_candidate_that_renders_closest(sh3, monkeypatch):
     """The default solves once per (pruning share, colour weight) of `prune_choice` x
-    `colour_choice`, with one batch program per share (the weight traced). Per share it
-    keeps the weight with the best mean PSNR against the full scene on the pass's own
-    cameras; between the shares, the one best on the held-out sampled rig. Each
-    candidate is the reduction with both values fixed."""
+    `colour_choice`, with one batch program per share (the weight traced); each solve
+    also yields every opacity rule of `opacity_choice`. Per (share, rule) it keeps the
+    weight with the best mean PSNR against the full scene on the pass's own cameras;
+    between those, the one best on the held-out sampled rig. Each candidate is the
+    reduction with all three values fixed."""
     from ghap_jax import driver, programs, splat
 
     config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64,
                                  choice_views=4)
     assert len(config.colour_choice) == 2 and len(config.prune_choice) == 2
+    assert config.opacity_choice == ("graded", "ink")
     count = 900
     seen, built = [], []
 
@@ -210,32 +213,37 @@ def test_the_choices_keep_the_candidate_that_renders_closest(sh3, monkeypatch):
     full = {k: [np.asarray(splat.render(sh3, c).image, np.float64) for c in cams]
             for k, cams in (("own", own), ("held", held))}
     on_own, scenes, blocks = {}, {}, {}
-    for f in config.prune_choice:
-        for w in config.colour_choice:
-            fixed = dataclasses.replace(config, colour_choice=(), prune_choice=(), prune=f,
-                                        gmr=dataclasses.replace(config.gmr, colour_weight=w))
-            scenes[f, w], fixed_info = gj.reduce(sh3, count=count, config=fixed)
-            assert (fixed_info.prune, fixed_info.colour_weight) == (f, w)
-            assert "choose" not in fixed_info.seconds and fixed_info.choice == ()
-            on_own[f, w], blocks[f] = _psnr_on(scenes[f, w], own, full["own"]), \
-                fixed_info.num_blocks
-    assert len({scenes[k].means.tobytes() for k in scenes}) == 4  # four distinct candidates
-    finalists = {f: max(config.colour_choice, key=lambda w: on_own[f, w])
-                 for f in config.prune_choice}
-    on_held = {f: _psnr_on(scenes[f, w], held, full["held"]) for f, w in finalists.items()}
-    best_f = max(on_held, key=on_held.get)
-    best = (best_f, finalists[best_f])
-    assert [(f, w) for f, w, *_ in info.choice] == list(on_own)
+    for f, w, rule in itertools.product(config.prune_choice, config.colour_choice,
+                                        config.opacity_choice):
+        fixed = dataclasses.replace(config, colour_choice=(), prune_choice=(), prune=f,
+                                    opacity=rule, opacity_choice=(),
+                                    gmr=dataclasses.replace(config.gmr, colour_weight=w))
+        scenes[f, w, rule], fixed_info = gj.reduce(sh3, count=count, config=fixed)
+        assert (fixed_info.prune, fixed_info.colour_weight, fixed_info.opacity) == (f, w, rule)
+        assert "choose" not in fixed_info.seconds and fixed_info.choice == ()
+        on_own[f, w, rule] = _psnr_on(scenes[f, w, rule], own, full["own"])
+        blocks[f] = fixed_info.num_blocks
+    distinct = {(scenes[k].means.tobytes(), scenes[k].opacity_logits.tobytes()) for k in scenes}
+    assert len(distinct) == 8
+    finalists = {(f, r): max(config.colour_choice, key=lambda w: on_own[f, w, r])
+                 for f in config.prune_choice for r in config.opacity_choice}
+    on_held = {(f, r): _psnr_on(scenes[f, w, r], held, full["held"])
+               for (f, r), w in finalists.items()}
+    best_f, best_r = max(on_held, key=on_held.get)
+    best = (best_f, finalists[best_f, best_r], best_r)
+    assert [(f, w, r) for f, w, r, *_ in info.choice] == list(on_own)
     np.testing.assert_allclose([a for *_, a, _ in info.choice], list(on_own.values()),
                                atol=0.01)
-    for f, w, _, b in info.choice:  # only each share's winner is rendered on the held rig
-        assert (b is None) == (finalists[f] != w)
-        assert b is None or abs(b - on_held[f]) < 0.01
-    assert (info.prune, info.colour_weight) == best and "choose" in info.seconds
+    for f, w, r, _, b in info.choice:  # only each (share, rule)'s winner is held out
+        assert (b is None) == (finalists[f, r] != w)
+        assert b is None or abs(b - on_held[f, r]) < 0.01
+    assert (info.prune, info.colour_weight, info.opacity) == best
+    assert "choose" in info.seconds
+    assert set(ours.extras) == set(sh3.extras)  # the alternatives' logits are not kept
     for x, y in zip(ours.__dict__.values(), scenes[best].__dict__.values()):
         if not isinstance(x, dict):  # the extras (SH-3's normals) are copied from donors
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    # one bar: the pass's 4 views and the held rig's 4, then the blocks once per candidate
+    # one bar: the pass's 4 views and the held rig's 4, then the blocks once per solve
     total = 8 + 2 * sum(blocks.values())
     assert seen[:8] == [(v, 8) for v in range(1, 9)] and seen[-1] == (total, total)
     assert all(d <= e for (d, _), (e, _) in zip(seen, seen[1:]))
@@ -248,7 +256,8 @@ def test_shares_that_drop_the_same_gaussians_are_solved_once(sh3):
                                  choice_views=4)
     count = sh3.count - 5
     _, info = gj.reduce(sh3, count=count, config=config)
-    assert info.pruned == 5 and [f for f, *_ in info.choice] == [0.02, 0.02]
+    assert info.pruned == 5 and [f for f, *_ in info.choice] == [0.02] * 4
+    assert [r for _, _, r, *_ in info.choice] == ["graded", "ink"] * 2
     with pytest.raises(ValueError, match="prune_choice"):
         gj.ReduceConfig(prune_choice=(0.02, 1.0))
     with pytest.raises(ValueError, match="choice_views"):
@@ -256,6 +265,11 @@ def test_shares_that_drop_the_same_gaussians_are_solved_once(sh3):
     with pytest.raises(ValueError, match="prune=0.01 would be ignored"):
         gj.ReduceConfig(prune=0.01)  # the choice would overrule it: say so
     assert gj.ReduceConfig(prune=0.01, prune_choice=()).prune_fractions == (0.01,)
+    with pytest.raises(ValueError, match="opacity='ink' would be ignored"):
+        gj.ReduceConfig(opacity="ink")
+    with pytest.raises(ValueError, match="opacity_choice must hold"):
+        gj.ReduceConfig(opacity_choice=("graded", "nearest"))
+    assert gj.ReduceConfig(opacity="ink", opacity_choice=()).opacity_rules == ("ink",)
 
 
 def test_no_choice_without_the_pass(sh3):
@@ -263,6 +277,6 @@ def test_no_choice_without_the_pass(sh3):
     _, info = gj.reduce(sh3, count=900, config=config)
     assert info.colour_weight == config.gmr.colour_weight == 0.0
     assert "choose" not in info.seconds and info.pruned == 0
-    assert info.prune == 0.0 and info.choice == ()
+    assert info.prune == 0.0 and info.choice == () and info.opacity == "graded"
     with pytest.raises(ValueError, match="colour_choice"):
         gj.ReduceConfig(colour_choice=(0.0, -1.0))

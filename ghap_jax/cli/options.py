@@ -55,9 +55,9 @@ class Option(NamedTuple):
 
 
 def _appearance(value: str) -> dict[str, str]:
-    blend = value == "blend"
-    return {"colour": "blend" if blend else "nearest",
-            "opacity": "graded" if blend else "nearest"}
+    if value == "blend":  # the default, opacity chosen as by default
+        return {"colour": "blend", "opacity": "graded"}
+    return {"colour": "nearest", "opacity": "nearest", "opacity_choice": ()}
 
 
 # Order matters where two options set one field: --opacity comes after --appearance.
@@ -89,11 +89,14 @@ OPTIONS: tuple[Option, ...] = (
            "opacity (see --opacity); nearest: copy the donor's (the reference)",
            choices=("nearest", "blend"), fields=_appearance),
     Option("--opacity", "opacity", "merged opacity, overriding --appearance: graded "
-           "(default; union for opaque clusters, ink for soft ones, by the most opaque "
-           "member), union 1 - prod(1 - alpha), ink (keeps the sum of opacity x projected "
-           "area), coverage (union weighted by each member's share of the area), fit (the "
-           "L2-closest merged amplitude, capped at union), nearest",
-           choices=("graded", "union", "ink", "coverage", "fit", "nearest")),
+           "(union for opaque clusters, ink for soft ones, by the most opaque member), "
+           "union 1 - prod(1 - alpha), ink (keeps the sum of opacity x projected area), "
+           "coverage (union weighted by each member's share of the area), fit (the "
+           "L2-closest merged amplitude, capped at union), nearest (default: graded or "
+           "ink, whichever renders closer to the input on the pruning share's held-out "
+           "views; given, that rule alone)",
+           choices=("graded", "union", "ink", "coverage", "fit", "nearest"),
+           fields=lambda v: {"opacity": v, "opacity_choice": ()}),
     Option("--frobenius-unit", "gmr.frobenius_unit", "frobenius cost unit in block Gaussian "
            "sizes (default 4; 0: the scene's own units, as the released code)", float),
     Option("--weight", "weight", "clustering weight: opacity (default, the paper) or ink "

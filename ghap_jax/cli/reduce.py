@@ -41,12 +41,12 @@ def add_parser(subparsers) -> None:
 
 def choice_fields(info) -> dict:
     """The JSON report of what a GHAP reduction chose (`ReduceInfo.prune`,
-    `colour_weight`, `choice`); empty for the baselines' infos."""
+    `colour_weight`, `opacity`, `choice`); empty for the baselines' infos."""
     if not hasattr(info, "choice"):
         return {}
-    return {"prune": info.prune, "colour_weight": info.colour_weight,
-            "choice": [{"prune": f, "colour_weight": w, "psnr_pass": a, "psnr_held_out": b}
-                       for f, w, a, b in info.choice]}
+    return {"prune": info.prune, "colour_weight": info.colour_weight, "opacity": info.opacity,
+            "choice": [{"prune": f, "colour_weight": w, "opacity": o, "psnr_pass": a,
+                        "psnr_held_out": b} for f, w, o, a, b in info.choice]}
 
 
 def reduce_scene(args: argparse.Namespace, scene, inp: Path, config, prune_cameras=None):
@@ -159,16 +159,17 @@ def method_report(info, config) -> tuple[dict, str]:
         "depth": info.depth, "blocks": info.num_blocks, "block_size": info.block_size,
         "cost": config.gmr.cost, "covariance": config.gmr.covariance_update,
         "frobenius_unit": config.gmr.frobenius_unit,
-        "colour": config.colour, "opacity": config.opacity, "weight": config.weight,
+        "colour": config.colour, "weight": config.weight,
         "prune_choice": list(config.prune_choice), "pruned": info.pruned,
-        "colour_choice": list(config.colour_choice), **choice_fields(info),
+        "colour_choice": list(config.colour_choice),
+        "opacity_choice": list(config.opacity_choice), **choice_fields(info),
     }
     words = (f"{config.gmr.cost} cost, {info.num_blocks} blocks of <= {info.block_size}, "
              f"{info.iterations_mean:.1f} iterations per block, {info.reseeded} re-seeded")
     if info.pruned:
         words = f"{info.pruned:,} unseen or faint Gaussians dropped first, " + words
     if "choose" in info.seconds:
-        words += f", pruning share {info.prune:g} and colour weight {info.colour_weight:g} " \
-                 f"chosen from {len(info.choice)} candidates"
+        words += f", pruning share {info.prune:g}, colour weight {info.colour_weight:g} " \
+                 f"and {info.opacity} opacity chosen from {len(info.choice)} candidates"
     return fields, words
 
