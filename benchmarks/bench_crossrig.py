@@ -37,7 +37,8 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
     KIND[+MOD...]: KIND is "orbit", "sampled" (the default sampled rig) or "sampled" with
     suffixes "-lK" (K image sizes, `RigConfig.levels`), "-sLO" (smallest image size LO x
     the resolution, `RigConfig.scale_range[0]`), "-zHI" (widest framing HI,
-    `RigConfig.zoom_range[1]`) and "-t" (cameras spread evenly, `RigConfig.spread`); each
+    `RigConfig.zoom_range[1]`) and "-t" / "-r" (cameras spread evenly, the default since the
+    eleventh session, / drawn independently: `RigConfig.spread`); each
     MOD adds its changes: "geom" trains geometry, "lr4" / "lr10" raise the appearance
     learning rates, "anchor" adds the anchor penalty, "val" stops early on the validation
     rig (scored every 50 steps), "crop" trains views larger than `resolution` on windows of
@@ -53,7 +54,7 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
                  "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50},
                  "crop": {"crop": resolution}, "b2": {"batch": 2}}
     kind, *mods = name.split("+")
-    rig_pattern = r"orbit|sampled(-l[1-9][0-9]*)?(-s[0-9.]+)?(-z[0-9.]+)?(-t)?"
+    rig_pattern = r"orbit|sampled(-l[1-9][0-9]*)?(-s[0-9.]+)?(-z[0-9.]+)?(-t|-r)?"
     if (not re.fullmatch(rig_pattern, kind)
             or any(m not in modifiers for m in mods)):
         raise ValueError(f"unknown variant {name!r}")
@@ -108,7 +109,7 @@ def rig_config(kind: str, resolution: int):
         base, levels=int(parts.get("l", base.levels)),
         scale_range=(float(parts.get("s", base.scale_range[0])), base.scale_range[1]),
         zoom_range=(base.zoom_range[0], float(parts.get("z", base.zoom_range[1]))),
-        spread="t" in parts or base.spread)
+        spread=False if "r" in parts else True if "t" in parts else base.spread)
 
 
 def _rig_key(kind: str, resolution: int) -> str:

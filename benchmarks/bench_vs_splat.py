@@ -40,6 +40,8 @@ def ghap_methods() -> dict[str, Callable]:
     base = ReduceConfig()
 
     def with_config(**changes):
+        if "opacity" in changes:  # a rule given is fixed, as --opacity does
+            changes["opacity_choice"] = ()
         cfg = dataclasses.replace(base, **changes)
         return lambda scene, count: reduce(scene, count=count, config=cfg)[0]
 

@@ -2,9 +2,10 @@
 
 Two sources of poses:
 
-- data-free (`sample_rig`): directions, distances (close-ups to the whole scene), fields of
-  view and image sizes drawn by stratified sampling, so that a refinement sees every
-  screen-space footprint a viewer may show;
+- data-free (`sample_rig`): directions (a Fibonacci sphere), close-up targets (one per
+  balanced cell of the scene), distances (close-ups to the whole scene), fields of view and
+  image sizes drawn by stratified sampling, so that a refinement sees every screen-space
+  footprint a viewer may show;
 - the user's cameras (`camera_rig`): those poses plus jittered poses that stay inside the
   convex hull of the camera centres (inside-out captures work: no orbit is used).
 
@@ -49,10 +50,12 @@ class RigConfig:
       quantile: quantile of the centre distances that defines the robust radius.
       margin: the robust radius is enlarged by this factor when the whole scene is framed.
       up: world direction shown upwards (3DGS scans are usually y-down, hence -y).
-      spread: spread the cameras evenly instead of independently at random: directions
-        on a randomly rotated Fibonacci sphere, close-up targets one per cell of a
-        balanced KD split of the Gaussians (each cell holds as many), so a draw of a few
-        dozen views neither leaves parts of the scene unseen nor piles up on others.
+      spread: spread the cameras evenly (the default) instead of independently at random:
+        directions on a randomly rotated Fibonacci sphere, close-up targets one per cell
+        of a balanced KD split of the Gaussians (each cell holds as many), so a draw of a
+        few dozen views neither leaves parts of the scene unseen nor piles up on others
+        (the refinement's worst cross-family cells gain most; benchmarks/RESULTS.md,
+        "Eleventh session")
     """
 
     resolution: int = 256
@@ -63,7 +66,7 @@ class RigConfig:
     quantile: float = 0.95
     margin: float = 1.1
     up: tuple[float, float, float] = (0.0, -1.0, 0.0)
-    spread: bool = False
+    spread: bool = True
 
     def __post_init__(self) -> None:
         if self.resolution < 8 or self.levels < 1:

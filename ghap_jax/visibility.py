@@ -106,8 +106,9 @@ def rig_psnr(scene: Scene, cameras: Sequence[Camera], references: Sequence[np.nd
 def choice_cameras(scene: Scene, views: int, size: int) -> list[Camera]:
     """The data-free cameras `ReduceConfig.prune_choice` and `colour_choice` score on:
     `views` cameras of size^2 px from `rigs.sample_rig` (seed `CHOICE_SEED`): stratified
-    directions, close-ups to the whole scene, fields of view 30-70 degrees."""
-    config = rigs.RigConfig(resolution=size, levels=1, scale_range=(1.0, 1.0))
+    directions, close-ups to the whole scene, fields of view 30-70 degrees. Independent
+    draws (`spread=False`): the choices were measured on this rig (benchmarks/RESULTS.md)."""
+    config = rigs.RigConfig(resolution=size, levels=1, scale_range=(1.0, 1.0), spread=False)
     return list(rigs.sample_rig(scene, views, config, seed=CHOICE_SEED).cameras)
 
 

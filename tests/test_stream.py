@@ -47,8 +47,8 @@ def biker_subset(tmp_path_factory):
     ("donut", {"count": 3_001}, _config("kl")),
     ("biker", {"ratio": 0.2}, _config("kl")),
     ("biker", {"count": 2_500}, _config("frobenius", ReduceConfig.reference(batch_size=100))),
-    # SH degree 3 and normals (extras); pruning leaves 32 blocks, so batches of 16
-    ("sh3", {"ratio": 0.1}, _config("frobenius", ReduceConfig(batch_size=16))),
+    # SH degree 3 and normals (extras); pruning leaves 16 or 32 blocks, so batches of 8
+    ("sh3", {"ratio": 0.1}, _config("frobenius", ReduceConfig(batch_size=8))),
 ], ids=["donut-ratio-frobenius", "donut-count-kl", "biker-ratio-kl",
         "biker-count-frobenius-reference", "sh3-ratio-frobenius"])
 def test_streamed_file_equals_in_memory_file(tmp_path, biker_subset, which, amount, config):
