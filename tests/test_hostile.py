@@ -29,13 +29,13 @@ from ghap_jax.scene import (
 
 N = 3_000
 # "default" runs the contribution pass (ReduceConfig.prune) on every hostile case, with
-# one colour weight and one pruning share (the choices solve four times; `test_visibility`
-# tests them, and `test_default_with_its_choices_on_hostile_values` below on hostile values);
-# the other configurations test the merge itself and skip the pass (each pass compiles
-# for its case)
+# one colour weight, pruning share and opacity rule (the choices solve four times and
+# render eight candidates; `test_visibility` tests them, and
+# `test_default_with_its_choices_on_hostile_values` below on hostile values); the other
+# configurations test the merge itself and skip the pass (each pass compiles for its case)
 CONFIGS = {cost: ReduceConfig(gmr=GMRConfig(cost=cost, covariance_update="moment"), prune=0.0)
            for cost in ("frobenius", "kl")}
-CONFIGS["default"] = ReduceConfig(colour_choice=(), prune_choice=())
+CONFIGS["default"] = ReduceConfig(colour_choice=(), prune_choice=(), opacity_choice=())
 CONFIGS["ink"] = ReduceConfig(weight="ink", opacity="ink", prune=0.0)
 
 
