@@ -120,8 +120,9 @@ def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: s
     def cluster_sum(values):
         return jax.ops.segment_sum(values, members, num_segments=num_blocks * m + 1)[:-1]
 
-    context = dict(rows=rows, result=result, members=members, log_scales=log_scales,
-                   cluster_sum=cluster_sum)
+    def logits(rule: str) -> jax.Array:
+        return _merged_opacity_logits(rule, rows, result, members, log_scales, cluster_sum)
+
     if colour == "blend":
         w = clustering_weights(rows, weight)
         wsum = jnp.maximum(cluster_sum(w), 1e-30)
@@ -129,18 +130,18 @@ def assemble(rows: Scene, mask: jax.Array, result: gmr.BlockResult, *, colour: s
         sh_rest = cluster_sum(w[:, None, None] * rows.sh_rest)
         reduced = reduced.replace(sh_dc=sh_dc, sh_rest=sh_rest / wsum[:, None, None])
     if opacity != "nearest":
-        reduced = reduced.replace(opacity_logits=merged_opacity_logits(opacity, **context))
+        reduced = reduced.replace(opacity_logits=logits(opacity))
     if alternatives:
         extras = dict(reduced.extras)
         for rule in alternatives:
-            extras[ALTERNATIVE + rule] = merged_opacity_logits(rule, **context)
+            extras[ALTERNATIVE + rule] = logits(rule)
         reduced = reduced.replace(extras=extras)
     return reduced
 
 
-def merged_opacity_logits(rule: str, *, rows: Scene, result: gmr.BlockResult,
-                          members: jax.Array, log_scales: jax.Array,
-                          cluster_sum) -> jax.Array:
+def _merged_opacity_logits(rule: str, rows: Scene, result: gmr.BlockResult,
+                           members: jax.Array, log_scales: jax.Array,
+                           cluster_sum) -> jax.Array:
     """(b * m,) opacity logits of the merged Gaussians under `rule` (not "nearest").
 
     Args:

@@ -157,9 +157,10 @@ def sample_rig(scene_or_means: Any, n: int, config: RigConfig = RigConfig(),
     Whole-scene views (zoom 1) look at the robust centre; close-ups (zoom < 1) look at a
     Gaussian centre of the scene (with `config.spread`, one from each balanced cell; else
     drawn at random), from outside (the direction points away from the scene's centre);
-    directions are a Fibonacci sphere with `config.spread`, else stratified. Zoom is log-uniform, field of view uniform in their ranges;
-    image sizes cycle through `config.sizes()` with the smallest most often (sampling
-    proportional to 1 / side keeps the cost per view even).
+    directions are a Fibonacci sphere with `config.spread`, else stratified. Zoom is
+    log-uniform, field of view uniform in their ranges; image sizes cycle through
+    `config.sizes()` with the smallest most often (sampling proportional to 1 / side keeps
+    the cost per view even).
 
     Args:
       scene_or_means: a Scene (anything with `.means`) or (N, 3) centres.
