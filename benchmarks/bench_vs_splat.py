@@ -59,25 +59,27 @@ def ghap_methods() -> dict[str, Callable]:
 
 def config_method(spec: str) -> Callable:
     """fn(scene, count) for a method named "ghap:field=value,...": ReduceConfig fields, and
-    GMRConfig fields as "gmr.field" (values parsed as float when they look like numbers),
+    GMRConfig and PartitionConfig fields as "gmr.field" and "partition.field" (values parsed as float when they look like numbers),
     e.g. "ghap:opacity=ink,weight=ink,gmr.cost=kl"; a given opacity, share or colour
     weight is fixed (no choice), as the CLI's options do."""
     from ghap_jax import ReduceConfig, reduce
 
-    top, sub = {}, {}
+    top, nested = {}, {"gmr": {}, "partition": {}}
     for item in spec.split(":", 1)[1].split(","):
         key, value = item.split("=")
         try:
             value = float(value) if "." in value or "e" in value.lower() else int(value)
         except ValueError:
             pass
-        (sub if key.startswith("gmr.") else top)[key.removeprefix("gmr.")] = value
+        group, _, field = key.rpartition(".")
+        (nested[group] if group else top)[field] = value
     fixed = {"opacity": "opacity_choice", "prune": "prune_choice"}
     top.update({fixed[k]: () for k in list(top) if k in fixed})
-    if "colour_weight" in sub:
+    if "colour_weight" in nested["gmr"]:
         top["colour_choice"] = ()
     base = ReduceConfig()
-    cfg = dataclasses.replace(base, gmr=dataclasses.replace(base.gmr, **sub), **top)
+    top.update({g: dataclasses.replace(getattr(base, g), **kw) for g, kw in nested.items()})
+    cfg = dataclasses.replace(base, **top)
     return lambda scene, count: reduce(scene, count=count, config=cfg)[0]
 
 

@@ -70,14 +70,13 @@ def test_reduce_prune_option(tmp_path, capsys):
     best = max(finalists, key=lambda c: c["psnr_held_out"])  # share and rule: held rig
     keys = ("prune", "colour_weight", "opacity")
     assert [best[k] for k in keys] == [report[k] for k in keys]
-    assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--prune", 0.05, "--force") == 0
-    report = json.loads(capsys.readouterr().out)  # a share given: no choice of shares
+    assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--prune", 0.05, "--opacity", "ink",
+               "--force") == 0
+    report = json.loads(capsys.readouterr().out)  # share and rule given: no choice of them
     assert report["prune"] == 0.05 and report["prune_choice"] == []
-    assert [c["prune"] for c in report["choice"]] == [0.05] * 4
-    assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--opacity", "ink", "--force") == 0
-    report = json.loads(capsys.readouterr().out)  # a rule given: no choice of rules
     assert report["opacity"] == "ink" and report["opacity_choice"] == []
-    assert {c["opacity"] for c in report["choice"]} == {"ink"} and len(report["choice"]) == 4
+    assert [(c["prune"], c["opacity"]) for c in report["choice"]] == [(0.05, "ink")] * 2
+    assert report["colour_weight"] in {c["colour_weight"] for c in report["choice"]}
     assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--prune", 0, "--force") == 0
     report = json.loads(capsys.readouterr().out)
     assert (report["prune"], report["pruned"], report["output_count"]) == (0.0, 0, 908)

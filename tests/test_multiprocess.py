@@ -31,7 +31,9 @@ from ghap_jax import reduce_file
 config = ReduceConfig(batch_size=30)
 reduced, info = reduce(read_scene(src), ratio=0.1, config=config)
 write_ply(reduced, out + ".memory.ply")
-streamed = reduce_file(src, out + ".stream.ply", ratio=0.1, config=config)
+# the stream with one solve (no choice): the choices' sharding is the in-memory run's
+one = ReduceConfig(batch_size=30, prune_choice=(), colour_choice=(), opacity_choice=())
+streamed = reduce_file(src, out + ".stream.ply", ratio=0.1, config=one)
 print(json.dumps(dict(devices=jax.device_count(), local=jax.local_device_count(),
                       processes=jax.process_count(), count=info.output_count,
                       streamed=streamed.streamed)))

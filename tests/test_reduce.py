@@ -17,12 +17,18 @@ R = types.SimpleNamespace(reduce=ghap_jax.reduce, ReduceConfig=ghap_jax.ReduceCo
                           block_quotas=plan.block_quotas)
 
 
+# One solve, no choice: the counts' subject is the quotas, and every candidate of the
+# default's choices is such a reduction (test_visibility); ratio 0.1 keeps the default.
+ONE_SOLVE = R.ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())
+
+
 @pytest.mark.parametrize("path", [DONUT, SH3], ids=["donut", "sh3"])
 @pytest.mark.parametrize("amount", [{"ratio": 0.1}, {"ratio": 0.013}, {"ratio": 0.5},
                                     {"count": 1}, {"count": 4321}])
 def test_exact_output_count(path, amount):
     scene = load(path)
-    out, info = R.reduce(scene, **amount)
+    config = R.ReduceConfig() if amount == {"ratio": 0.1} else ONE_SOLVE
+    out, info = R.reduce(scene, **amount, config=config)
     want = amount.get("count") or int(np.floor(amount["ratio"] * scene.count))
     assert out.count == info.output_count == want
     assert out.sh_rest.shape == (want,) + scene.sh_rest.shape[1:]

@@ -174,12 +174,14 @@ def test_given_cameras_are_shrunk_to_the_pass_size():
                                np.asarray(splat.contributions(scene, [small])), rtol=1e-6)
 
 
-def _psnr_on(scene, cams, full) -> float:
-    """Mean PSNR (dB) of `scene`'s renders (the renderer, black) against `full`'s images."""
+def _psnr_on(scene, cams, full, capacity=None) -> float:
+    """Mean PSNR (dB) of `scene`'s renders (the renderer, black) against `full`'s images.
+    `capacity`: one set of buffers for every render (it grows on overflow), so the views
+    share one compiled renderer instead of one per estimated size."""
     from ghap_jax import splat
 
-    mses = [np.mean((np.asarray(splat.render(scene, c).image, np.float64) - f) ** 2)
-            for c, f in zip(cams, full)]
+    mses = [np.mean((np.asarray(splat.render(scene, c, capacity=capacity).image, np.float64)
+                     - f) ** 2) for c, f in zip(cams, full)]
     return float(np.mean([10 * np.log10(1 / m) for m in mses]))
 
 
@@ -210,8 +212,9 @@ def test_the_choices_keep_the_candidate_that_renders_closest(sh3, monkeypatch):
     assert len(built) == 4 and built[0] == built[1] and built[2] == built[3]
     own, held = visibility.pass_cameras(sh3, 4, 64), visibility.choice_cameras(sh3, 4, 64)
     assert not any(np.allclose(c.R, o.R) for c in held for o in own)  # another rig
-    full = {k: [np.asarray(splat.render(sh3, c).image, np.float64) for c in cams]
-            for k, cams in (("own", own), ("held", held))}
+    capacity = splat.estimate_capacity(sh3, [*own, *held])
+    full = {k: [np.asarray(splat.render(sh3, c, capacity=capacity).image, np.float64)
+                for c in cams] for k, cams in (("own", own), ("held", held))}
     on_own, scenes, blocks = {}, {}, {}
     for f, w, rule in itertools.product(config.prune_choice, config.colour_choice,
                                         config.opacity_choice):
@@ -221,13 +224,13 @@ def test_the_choices_keep_the_candidate_that_renders_closest(sh3, monkeypatch):
         scenes[f, w, rule], fixed_info = gj.reduce(sh3, count=count, config=fixed)
         assert (fixed_info.prune, fixed_info.colour_weight, fixed_info.opacity) == (f, w, rule)
         assert "choose" not in fixed_info.seconds and fixed_info.choice == ()
-        on_own[f, w, rule] = _psnr_on(scenes[f, w, rule], own, full["own"])
+        on_own[f, w, rule] = _psnr_on(scenes[f, w, rule], own, full["own"], capacity)
         blocks[f] = fixed_info.num_blocks
     distinct = {(scenes[k].means.tobytes(), scenes[k].opacity_logits.tobytes()) for k in scenes}
     assert len(distinct) == 8
     finalists = {(f, r): max(config.colour_choice, key=lambda w: on_own[f, w, r])
                  for f in config.prune_choice for r in config.opacity_choice}
-    on_held = {(f, r): _psnr_on(scenes[f, w, r], held, full["held"])
+    on_held = {(f, r): _psnr_on(scenes[f, w, r], held, full["held"], capacity)
                for (f, r), w in finalists.items()}
     best_f, best_r = max(on_held, key=on_held.get)
     best = (best_f, finalists[best_f, best_r], best_r)
