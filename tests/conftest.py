@@ -16,6 +16,11 @@ DONUT = DATA / "3dgs_v3dg_donut" / "fused.ply"
 SH3 = DATA / "3dgs_small_sh3_9k" / "point_cloud.ply"
 INRIA_PLYS = [BIKER, DONUT, SH3]
 
+# CLI options that fix the default's three choices (share, rule, colour weight), so a
+# command solves once: for tests whose subject is not the reduction (the choices have
+# their own tests in test_visibility, test_cli and test_cli_refine).
+ONE_SOLVE = ("--prune", "0.02", "--opacity", "graded", "--colour-weight", "0")
+
 # In-process CLI tests must not write a compilation cache into the user's home.
 os.environ.setdefault("GHAP_JAX_CACHE", "off")
 

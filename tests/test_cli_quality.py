@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 
+from conftest import ONE_SOLVE
 from ghap_jax import cli
 from ghap_jax.cameras import save_inria_cameras
 from ghap_jax.io import read_scene, write_scene
@@ -32,7 +33,7 @@ def test_compact_an_inria_output_folder_scores_both_families(tmp_path, capsys):
     save_inria_cameras(folder / "cameras.json", _inside_cameras(16, size=32))
     out = tmp_path / "small.ply"
     assert run("compact", folder, out, "--count", 300, "--steps", 30, "--resolution", 32,
-               "--json") == 0
+               "--json", *ONE_SOLVE) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["input_count"] == 2000 and read_scene(out).count == 300
     # 16 cameras: 0 and 8 held out, 14 trained on plus 14 jittered poses

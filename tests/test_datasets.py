@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from conftest import ONE_SOLVE
 from ghap_jax import cli
 from ghap_jax.cameras import CameraFormatError
 from ghap_jax.datasets import load_dataset
@@ -95,7 +96,7 @@ def test_cli_image_commands_skip_frames_without_an_image(tmp_path, capsys, comma
     _capture(capture, 10, set(range(10)) - {3, 6})
     _tiny_scene(scene)
     argv = {"refine": ["refine", scene, out, "--steps", "1"],
-            "compact": ["compact", scene, out, "--count", "4", "--steps", "1"],
+            "compact": ["compact", scene, out, "--count", "4", "--steps", "1", *ONE_SOLVE],
             "eval": ["eval", scene]}[command]
     assert cli.main([str(a) for a in argv] + ["--images", str(capture), "--json"]) == 0
     captured = capsys.readouterr()
@@ -124,7 +125,8 @@ def test_compact_images_prunes_with_the_photographs_cameras(tmp_path, monkeypatc
         return real(scene, views, size, cameras)
 
     monkeypatch.setattr(visibility, "pass_cameras", recording)
-    argv = ["compact", scene, out, "--count", "4", "--steps", "1", "--images", capture]
+    argv = ["compact", scene, out, "--count", "4", "--steps", "1", "--images", capture,
+            *ONE_SOLVE]
     assert cli.main([str(a) for a in argv]) == 0
     want = load_cameras(capture).cameras
     assert seen and seen[0] is not None and len(seen[0]) == len(want) == 10
