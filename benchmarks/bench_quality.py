@@ -79,6 +79,10 @@ def ghap_methods() -> dict[str, object]:
         "ghap-coverage-opacity": dataclasses.replace(base, opacity="coverage",
                                                      opacity_choice=()),
         "ghap-ink": dataclasses.replace(base, weight="ink", opacity="ink", opacity_choice=()),
+        "ghap-blocks-512": dataclasses.replace(
+            base, partition=dataclasses.replace(base.partition, block_size=512)),
+        "ghap-blocks-1024": dataclasses.replace(
+            base, partition=dataclasses.replace(base.partition, block_size=1024)),
         "ghap-reference": ReduceConfig.reference(),
         # the default before k-means++ starts and graded opacity (2026-12-16)
         "ghap-previous": dataclasses.replace(
