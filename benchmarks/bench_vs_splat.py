@@ -59,9 +59,10 @@ def ghap_methods() -> dict[str, Callable]:
 
 def config_method(spec: str) -> Callable:
     """fn(scene, count) for a method named "ghap:field=value,...": ReduceConfig fields, and
-    GMRConfig and PartitionConfig fields as "gmr.field" and "partition.field" (values parsed as float when they look like numbers),
-    e.g. "ghap:opacity=ink,weight=ink,gmr.cost=kl"; a given opacity, share or colour
-    weight is fixed (no choice), as the CLI's options do."""
+    GMRConfig and PartitionConfig fields as "gmr.field" and "partition.field" (values
+    parsed as float when they look like numbers), e.g. "ghap:opacity=ink,gmr.cost=kl" or
+    "ghap:partition.block_size=1024"; a given opacity, share or colour weight is fixed (no
+    choice), as the CLI's options do."""
     from ghap_jax import ReduceConfig, reduce
 
     top, nested = {}, {"gmr": {}, "partition": {}}
