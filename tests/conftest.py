@@ -86,20 +86,9 @@ def _fresh_jax_caches():
     gc.collect()
 
 
-# The longest files first. CI runs `-n 2 --dist loadfile --no-loadscope-reorder`: a worker
-# takes whole files in collection order. xdist's default order (most tests first) put the
-# one-test, two-process test_multiprocess last, where it ran alone for minutes while the
-# other worker idled (twelfth session). The other files keep their order.
-LONGEST_FILES = ("test_multiprocess.py", "test_visibility.py", "test_cli_refine.py",
-                 "test_reduce.py", "test_stream.py", "test_crossrig.py")
-
-
 def pytest_collection_modifyitems(config, items):
-    """The longest files first (stable: each file's own order is kept). Tests marked
-    `xla_crash` run only when asked for (`-m xla_crash`): they reproduce an upstream crash
-    rather than test this project."""
-    first = {name: rank for rank, name in enumerate(LONGEST_FILES)}
-    items.sort(key=lambda item: first.get(item.path.name, len(first)))
+    """Tests marked `xla_crash` run only when asked for (`-m xla_crash`): they reproduce
+    an upstream crash rather than test this project."""
     if "xla_crash" in (config.getoption("markexpr") or ""):
         return
     chosen = [item for item in items if not item.get_closest_marker("xla_crash")]
