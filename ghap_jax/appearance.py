@@ -8,6 +8,8 @@ member cheapest to it under the cost. Pure and jit-compatible; rules are static 
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import jax
 import jax.numpy as jnp
 
@@ -181,3 +183,25 @@ def _merged_opacity_logits(rule: str, rows: Scene, result: gmr.BlockResult,
         merged = jnp.clip(-jnp.expm1(clear), 1e-12, union)
     return jnp.clip(jnp.log(merged) - jnp.log1p(-merged), -OPACITY_LOGIT_LIMIT,
                     OPACITY_LOGIT_LIMIT)
+
+
+def with_opacities(scene: Scene, rules: Sequence[str]) -> dict[str, Scene]:
+    """{rule: `scene` with that rule's opacities}: the first rule's are the scene's own,
+    the others' the extras `assemble(alternatives=)` left (then removed)."""
+    keys = [ALTERNATIVE + rule for rule in rules[1:]]
+    plain = scene.replace(extras={k: v for k, v in scene.extras.items() if k not in keys})
+    out = {rules[0]: plain}
+    for rule, key in zip(rules[1:], keys):
+        out[rule] = plain.replace(opacity_logits=scene.extras[key])
+    return out
+
+
+def keep_rules(scene: Scene, solved: Sequence[str], wanted: Sequence[str]) -> Scene:
+    """`scene` assembled with opacity rules `solved` (the first in `opacity_logits`, the
+    others as `ALTERNATIVE` extras), as if assembled with `wanted` (a subset of them)."""
+    if tuple(solved) == tuple(wanted):
+        return scene
+    rules = with_opacities(scene, solved)
+    extras = {**rules[wanted[0]].extras,
+              **{ALTERNATIVE + rule: rules[rule].opacity_logits for rule in wanted[1:]}}
+    return rules[wanted[0]].replace(extras=extras)

@@ -34,7 +34,8 @@ from ghap_jax.functional import BlockStats, pad_blocks
 from ghap_jax.io import load_scene, write_scene
 from ghap_jax.io._common import check_on_invalid, fail
 from ghap_jax.io.ply import vertex_memmap
-from ghap_jax.plan import Allocation, Plan, ReduceConfig, block_quotas, make_plan
+from ghap_jax.plan import (Allocation, Plan, ReduceConfig, block_quotas, make_plan,
+                           shared_settings)
 from ghap_jax.programs import batch_program
 from ghap_jax.scene import Scene
 from ghap_jax.sinks import MemorySink, ply_sink
@@ -399,9 +400,6 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float],
     candidate as (pruning share, colour weight, opacity rule, PSNR on the pass's cameras,
     PSNR on the held-out rig or None where it was not rendered there)."""
     seconds["choose"] = 0.0
-    # The term on for every candidate (its weight traced): one program solves them all.
-    switched = dataclasses.replace(
-        config, gmr=dataclasses.replace(config.gmr, colour_weight=max(weights)))
     total = len(weights) * sum(c.plan.num_blocks for c in candidates)
     held = measured.held or measured.rig
     # every candidate has the same count: one renderer's buffers, sized on the first
@@ -421,11 +419,11 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float],
     for cand in candidates:
         for weight in weights:
             got = MemorySink()
-            stats = _solve_into(cand.source, got, cand.blocks, cand.plan, switched,
+            stats = _solve_into(cand.source, got, cand.blocks, cand.plan, config,
                                 _offset(progress, views, before, total), seconds, weight,
                                 alternatives=tuple(rules[1:]))
             before += cand.plan.num_blocks
-            for rule, scene in with_opacities(got.scene, rules).items():
+            for rule, scene in appearance.with_opacities(got.scene, rules).items():
                 score = score_on(scene, measured.rig)
                 scores.append([cand.fraction, float(weight), rule, round(score, 4), None])
                 key = (cand.fraction, rule)
@@ -442,17 +440,6 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float],
     sink.append(rows)
     sink.finish()
     return cand, weight, rule, stats, tuple(tuple(s) for s in scores)
-
-
-def with_opacities(scene: Scene, rules: Sequence[str]) -> dict[str, Scene]:
-    """{rule: `scene` with that rule's opacities}: the first rule's are the scene's own,
-    the others' the extras `appearance.assemble(alternatives=)` left (then removed)."""
-    keys = [appearance.ALTERNATIVE + rule for rule in rules[1:]]
-    plain = scene.replace(extras={k: v for k, v in scene.extras.items() if k not in keys})
-    out = {rules[0]: plain}
-    for rule, key in zip(rules[1:], keys):
-        out[rule] = plain.replace(opacity_logits=scene.extras[key])
-    return out
 
 
 class _Discard:
@@ -501,18 +488,18 @@ def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan
                 alternatives: tuple[str, ...] = ()) -> BlockStats:
     """Solve every block of `plan` in batches into `sink`; returns the blocks' stats.
 
-    The colour weight (`colour_weight`, else `config.gmr.colour_weight`; read when the
-    latter is > 0) is a traced argument of the batch program, so every weight > 0 shares
-    one compiled program. `alternatives`: opacity rules whose logits the rows also carry
-    as extras (`appearance.assemble`).
+    The colour weight (`colour_weight`, else `config.gmr.colour_weight`) is a traced
+    argument of the batch program, and the program is `plan.shared_settings`', so runs that
+    differ only in their weight or in which rules of `plan.SHARED_RULES` they ask for share one
+    compiled program. `alternatives`: opacity rules whose logits the rows also carry as
+    extras (`appearance.assemble`).
     """
     place = _placement(config.shard)
     num_blocks, m = plan.num_blocks, plan.components
     b = batch_blocks(config, num_blocks, place.devices)
     keys = np.asarray(_block_keys(config.seed, num_blocks))
-    settings = config.solve_settings._replace(alternatives=alternatives)
-    if settings.gmr.colour_weight > 0:  # on, at the traced weight
-        settings = settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
+    wanted = config.solve_settings._replace(alternatives=alternatives)
+    settings = shared_settings(wanted)
     weight = np.float32(config.gmr.colour_weight if colour_weight is None else colour_weight)
     starts = range(0, num_blocks, b)
     program = None
@@ -543,7 +530,9 @@ def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan
         real = min(b, num_blocks - start)
         keep = plan.quotas[start:start + real]
         used = np.flatnonzero(np.arange(m)[None, :] < keep[:, None])
-        sink.append(jax.tree_util.tree_map(lambda leaf: leaf[used], merged))
+        sink.append(appearance.keep_rules(
+            jax.tree_util.tree_map(lambda leaf: leaf[used], merged), settings.rules,
+            wanted.rules))
         parts.append(BlockStats(*(x[:real] for x in stats)))
         t = time.perf_counter()
         seconds["assemble"] += t - t1

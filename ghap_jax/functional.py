@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ghap_jax import appearance, gmr, partition
-from ghap_jax.plan import ReduceConfig, SolveSettings, make_plan
+from ghap_jax.plan import ReduceConfig, SolveSettings, make_plan, shared_settings
 from ghap_jax.scene import Scene, covariances
 
 
@@ -230,7 +230,11 @@ def reduce(scene: Scene, count: int, *, config: ReduceConfig = ReduceConfig(),
     rows = jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf)[blocks.index.reshape(-1)],
                                   scene)
     keys = jax.random.split(key, plan.num_blocks)
+    # the host driver's program (`plan.shared_settings`), so both give the same Gaussians
+    settings = shared_settings(config.solve_settings)
     merged, stats = reduce_rows(rows, blocks.mask, jnp.asarray(plan.quotas, jnp.int32), keys,
-                                plan.components, config.solve_settings, config.batch_size)
+                                plan.components, settings, config.batch_size,
+                                jnp.float32(config.gmr.colour_weight))
     keep = plan.used_slots()
-    return jax.tree_util.tree_map(lambda leaf: leaf[keep], merged), stats
+    merged = jax.tree_util.tree_map(lambda leaf: leaf[keep], merged)
+    return appearance.keep_rules(merged, settings.rules, (config.opacity,)), stats

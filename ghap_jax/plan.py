@@ -227,6 +227,34 @@ class SolveSettings(NamedTuple):
     min_variance: float
     alternatives: tuple[str, ...] = ()  # opacity rules computed beside `opacity`
 
+    @property
+    def rules(self) -> tuple[str, ...]:
+        """Every opacity rule the program computes, `opacity` first."""
+        return (self.opacity, *self.alternatives)
+
+
+# The opacity rules the default chooses between (`ReduceConfig.opacity_choice`): a solve
+# that asks for rules among them computes all of them (`shared_settings`).
+SHARED_RULES: tuple[str, ...] = ReduceConfig().opacity_choice
+
+
+def shared_settings(settings: SolveSettings) -> SolveSettings:
+    """The static settings of the program that solves a run asking for `settings`.
+
+    The colour term is always on, its weight a traced argument (weight 0 makes the colour
+    features zeros: the costs are the same up to float rounding), and a run whose rules
+    (`opacity`, then `alternatives`) all lie in `SHARED_RULES` computes every rule of
+    `SHARED_RULES` (each rule's logits are computed on their own; the caller keeps those
+    it asked for, `appearance.keep_rules`). So the default's choices and runs with fixed
+    values (a pruning share, an opacity rule, a colour weight) share one compiled program
+    per shape, instead of compiling one each; the extra work is a few colour columns in
+    the costs and one more opacity rule.
+    """
+    settings = settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
+    if set(settings.rules) <= set(SHARED_RULES):
+        settings = settings._replace(opacity=SHARED_RULES[0], alternatives=SHARED_RULES[1:])
+    return settings
+
 
 def target_count(n: int, ratio: float | None, count: int | None) -> int:
     """The number of Gaussians to keep; raises ValueError for a request that can't be met."""

@@ -26,6 +26,7 @@ from typing import Any, Callable
 import jax
 from jax import export  # a submodule to import by name on older jax
 
+from ghap_jax.appearance import ALTERNATIVE
 from ghap_jax.functional import BlockStats, reduce_rows, reduce_rows_jit
 from ghap_jax.plan import SolveSettings
 
@@ -83,10 +84,13 @@ def _flat_program(tree, m: int, settings: SolveSettings, traced: list) -> Callab
     return run
 
 
-def _output_tree(args: Any):
+def _output_tree(args: Any, settings: SolveSettings):
     """The structure of reduce_rows' output: the rows' own Scene structure (every field,
-    extras included, is carried) and the four BlockStats."""
-    return jax.tree_util.tree_structure((args[0], BlockStats(0, 0, 0, 0)))
+    extras included, is carried) with one extra per alternative opacity rule, and the
+    four BlockStats."""
+    rows = args[0]
+    extras = {**rows.extras, **{ALTERNATIVE + rule: 0 for rule in settings.alternatives}}
+    return jax.tree_util.tree_structure((rows.replace(extras=extras), BlockStats(0, 0, 0, 0)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -140,7 +144,7 @@ def batch_program(args: Any, m: int, settings: SolveSettings,
         return plain
     leaves, tree = jax.tree_util.tree_flatten(args)
     specs = tuple((tuple(x.shape), jax.numpy.dtype(x.dtype)) for x in leaves)
-    out_tree = _output_tree(args)
+    out_tree = _output_tree(args, settings)
     call = _load_or_export(str(folder / f"{program_key(args, m, settings)}.jax"), tree,
                            specs, m, settings, out_tree)
     if call is None:

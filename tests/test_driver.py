@@ -45,6 +45,52 @@ def test_few_programs_and_no_recompilation_for_seed_batch_size_or_similar_scene(
         dict(log.counts)
 
 
+
+def test_fixed_weights_and_rules_share_the_defaults_program(tagged, monkeypatch):
+    """Runs that differ only in the colour weight or in an opacity rule of the default's
+    choice (`plan.SHARED_RULES`) run one compiled batch program (`plan.shared_settings`),
+    and each gets what a program of its own settings gives (the static colour term off at
+    weight 0, only its rule), up to float rounding."""
+    from ghap_jax import appearance, programs
+    from ghap_jax.plan import SHARED_RULES
+
+    def solve(own_programs: bool):
+        built, outs = [], {}
+
+        def recording(args, m, settings, **kwargs):
+            built.append(programs.program_key(args, m, settings))
+            return programs.batch_program(args, m, settings, **kwargs)
+
+        def own(settings):  # each run's own settings: the term static, only its rule
+            if settings.gmr.colour_weight == 0:
+                return settings
+            return settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
+
+        with monkeypatch.context() as patch:
+            patch.setattr(driver, "batch_program", recording)
+            if own_programs:
+                patch.setattr(driver, "shared_settings", own)
+            for weight in (0.0, 0.25):
+                for rule in SHARED_RULES:
+                    config = dataclasses.replace(CONFIG, opacity=rule, gmr=dataclasses.replace(
+                        CONFIG.gmr, colour_weight=weight))
+                    outs[weight, rule], info = gj.reduce(tagged, ratio=0.1, config=config)
+                    assert (info.colour_weight, info.opacity) == (weight, rule)
+        return built, outs
+
+    shared_keys, shared = solve(False)
+    own_keys, own = solve(True)
+    assert len(set(shared_keys)) == 1 and len(set(own_keys)) == 4
+    for key, got in shared.items():
+        assert set(got.extras) == set(tagged.extras)  # no alternative is left over
+        assert not any(k.startswith(appearance.ALTERNATIVE) for k in got.extras)
+        for x, y in zip(got.__dict__.values(), own[key].__dict__.values()):
+            if not isinstance(x, dict):
+                np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(shared[0.0, "graded"].opacity_logits,
+                           shared[0.0, "ink"].opacity_logits)  # the rule is each run's own
+
+
 def test_allocation_decides_each_blocks_count_and_partition_is_reusable(tagged):
     n, count = tagged.count, 300
     plan = make_plan(n, CONFIG, count=count)
