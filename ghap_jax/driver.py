@@ -400,6 +400,9 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float],
     candidate as (pruning share, colour weight, opacity rule, PSNR on the pass's cameras,
     PSNR on the held-out rig or None where it was not rendered there)."""
     seconds["choose"] = 0.0
+    # The term on for every candidate (its weight traced): one program solves them all.
+    switched = dataclasses.replace(
+        config, gmr=dataclasses.replace(config.gmr, colour_weight=max(weights)))
     total = len(weights) * sum(c.plan.num_blocks for c in candidates)
     held = measured.held or measured.rig
     # every candidate has the same count: one renderer's buffers, sized on the first
@@ -419,7 +422,7 @@ def _solve_choosing(candidates: list[_Candidate], weights: Sequence[float],
     for cand in candidates:
         for weight in weights:
             got = MemorySink()
-            stats = _solve_into(cand.source, got, cand.blocks, cand.plan, config,
+            stats = _solve_into(cand.source, got, cand.blocks, cand.plan, switched,
                                 _offset(progress, views, before, total), seconds, weight,
                                 alternatives=tuple(rules[1:]))
             before += cand.plan.num_blocks
@@ -488,10 +491,10 @@ def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan
                 alternatives: tuple[str, ...] = ()) -> BlockStats:
     """Solve every block of `plan` in batches into `sink`; returns the blocks' stats.
 
-    The colour weight (`colour_weight`, else `config.gmr.colour_weight`) is a traced
-    argument of the batch program, and the program is `plan.shared_settings`', so runs that
-    differ only in their weight or in which rules of `plan.SHARED_RULES` they ask for share one
-    compiled program. `alternatives`: opacity rules whose logits the rows also carry as
+    The colour weight (`colour_weight`, else `config.gmr.colour_weight`; read when the
+    latter is > 0) is a traced argument of the batch program, and the program is
+    `plan.shared_settings`', so runs that differ only in a positive weight or in which
+    rules of `plan.SHARED_RULES` they ask for share one compiled program. `alternatives`: opacity rules whose logits the rows also carry as
     extras (`appearance.assemble`).
     """
     place = _placement(config.shard)

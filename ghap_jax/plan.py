@@ -241,16 +241,18 @@ SHARED_RULES: tuple[str, ...] = ReduceConfig().opacity_choice
 def shared_settings(settings: SolveSettings) -> SolveSettings:
     """The static settings of the program that solves a run asking for `settings`.
 
-    The colour term is always on, its weight a traced argument (weight 0 makes the colour
-    features zeros: the costs are the same up to float rounding), and a run whose rules
-    (`opacity`, then `alternatives`) all lie in `SHARED_RULES` computes every rule of
-    `SHARED_RULES` (each rule's logits are computed on their own; the caller keeps those
-    it asked for, `appearance.keep_rules`). So the default's choices and runs with fixed
-    values (a pruning share, an opacity rule, a colour weight) share one compiled program
-    per shape, instead of compiling one each; the extra work is a few colour columns in
-    the costs and one more opacity rule.
+    A run whose rules (`opacity`, then `alternatives`) all lie in `SHARED_RULES` computes
+    every rule of `SHARED_RULES` (each rule's logits are computed on their own, so the
+    others change none; the caller keeps those it asked for, `appearance.keep_rules`),
+    and a colour term that is on has its weight traced (`GMRConfig.colour_weight` > 0:
+    every positive weight shares the program). So the default's choices and runs with a
+    fixed share, rule or positive weight share one compiled program per shape; the extra
+    work is one more opacity rule. Weight 0 keeps the term off, statically: at weight 0
+    an "on" program differs from it by float rounding, which was seen to move cluster
+    donors between one device and four (tests/test_sharding.py).
     """
-    settings = settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
+    if settings.gmr.colour_weight > 0:
+        settings = settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
     if set(settings.rules) <= set(SHARED_RULES):
         settings = settings._replace(opacity=SHARED_RULES[0], alternatives=SHARED_RULES[1:])
     return settings

@@ -47,10 +47,10 @@ def test_few_programs_and_no_recompilation_for_seed_batch_size_or_similar_scene(
 
 
 def test_fixed_weights_and_rules_share_the_defaults_program(tagged, monkeypatch):
-    """Runs that differ only in the colour weight or in an opacity rule of the default's
-    choice (`plan.SHARED_RULES`) run one compiled batch program (`plan.shared_settings`),
-    and each gets what a program of its own settings gives (the static colour term off at
-    weight 0, only its rule), up to float rounding."""
+    """Runs that differ only in an opacity rule of the default's choice
+    (`plan.SHARED_RULES`) run one compiled batch program per colour weight class (off at
+    0, traced above; `plan.shared_settings`), and each gets what a program of its own
+    settings gives (only its rule), up to float rounding."""
     from ghap_jax import appearance, programs
     from ghap_jax.plan import SHARED_RULES
 
@@ -61,7 +61,7 @@ def test_fixed_weights_and_rules_share_the_defaults_program(tagged, monkeypatch)
             built.append(programs.program_key(args, m, settings))
             return programs.batch_program(args, m, settings, **kwargs)
 
-        def own(settings):  # each run's own settings: the term static, only its rule
+        def own(settings):  # each run's own settings: only its rule
             if settings.gmr.colour_weight == 0:
                 return settings
             return settings._replace(gmr=dataclasses.replace(settings.gmr, colour_weight=1.0))
@@ -80,7 +80,8 @@ def test_fixed_weights_and_rules_share_the_defaults_program(tagged, monkeypatch)
 
     shared_keys, shared = solve(False)
     own_keys, own = solve(True)
-    assert len(set(shared_keys)) == 1 and len(set(own_keys)) == 4
+    assert len(set(shared_keys)) == 2 and len(set(own_keys)) == 4
+    assert shared_keys[0] == shared_keys[1] and shared_keys[2] == shared_keys[3]
     for key, got in shared.items():
         assert set(got.extras) == set(tagged.extras)  # no alternative is left over
         assert not any(k.startswith(appearance.ALTERNATIVE) for k in got.extras)
