@@ -492,10 +492,10 @@ def _solve_into(source: Source, sink: Sink, blocks: partition.Blocks, plan: Plan
     """Solve every block of `plan` in batches into `sink`; returns the blocks' stats.
 
     The colour weight (`colour_weight`, else `config.gmr.colour_weight`; read when the
-    latter is > 0) is a traced argument of the batch program, and the program is
-    `plan.shared_settings`', so runs that differ only in a positive weight or in which
-    rules of `plan.SHARED_RULES` they ask for share one compiled program. `alternatives`: opacity rules whose logits the rows also carry as
-    extras (`appearance.assemble`).
+    latter is > 0) is a traced argument of the batch program, whose static settings are
+    `plan.shared_settings`, so runs that differ only in a positive weight or in which rules
+    of `plan.SHARED_RULES` they ask for share one compiled program. `alternatives`: opacity
+    rules whose logits the rows also carry as extras (`appearance.assemble`).
     """
     place = _placement(config.shard)
     num_blocks, m = plan.num_blocks, plan.components

@@ -45,7 +45,6 @@ def test_few_programs_and_no_recompilation_for_seed_batch_size_or_similar_scene(
         dict(log.counts)
 
 
-
 def test_fixed_weights_and_rules_share_the_defaults_program(tagged, monkeypatch):
     """Runs that differ only in an opacity rule of the default's choice
     (`plan.SHARED_RULES`) run one compiled batch program per colour weight class (off at
