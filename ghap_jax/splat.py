@@ -476,23 +476,46 @@ def _chunk_alpha(tiles: Array, params: Array, ntx: int, tile: int):
     return alpha, raw, used & (raw < ALPHA_MAX), dx, dy
 
 
+_SCAN_BLOCK = 16  # elements per unrolled block of `_inclusive_scan`
+
+
+def _inclusive_scan(x: Array, op: Callable[[Array, Array], Array]) -> jax.Array:
+    """(B, C, P) running `op` (multiply or add) along axis 1, in two unrolled levels.
+
+    Axis 1 is cut into blocks of `_SCAN_BLOCK`: a chain within every block at once, then a
+    chain over the blocks' totals, combined with one more `op`: k + C / k steps (20 for a
+    chunk of 64) instead of C. On CPU it runs as fast as one chain of C steps (both run
+    about 1.8x faster than `jnp.cumprod`'s associative scan), and a render compiles about
+    a quarter faster, its gradient about a third (RESULTS.md, "Fourteenth session"). Only
+    float rounding differs from the single chain.
+    """
+    def running(parts):  # the unrolled chain: [p0, p0 op p1, ...]
+        out = parts[:1]
+        for part in parts[1:]:
+            out.append(op(out[-1], part))
+        return out
+
+    B, C, P = x.shape
+    k = math.gcd(C, _SCAN_BLOCK)
+    blocks = x.reshape(B, C // k, k, P)
+    # (B, C/k, k, P) running op within each block
+    inner = jnp.stack(running([blocks[:, :, c] for c in range(k)]), axis=2)
+    if C == k:
+        return inner.reshape(B, C, P)
+    # op over the blocks before block c, for blocks 1..C/k-1
+    past = jnp.stack(running([inner[:, c, -1] for c in range(C // k - 1)]), axis=1)
+    rest = op(inner[:, 1:], past[:, :, None])
+    return jnp.concatenate([inner[:, :1], rest], axis=1).reshape(B, C, P)
+
+
 def _inclusive_products(one_m: Array) -> jax.Array:
-    """(B, C, P) running product along axis 1 (an unrolled chain: fast on CPU)."""
-    prods, run = [], None
-    for c in range(one_m.shape[1]):
-        run = one_m[:, c] if run is None else run * one_m[:, c]
-        prods.append(run)
-    return jnp.stack(prods, axis=1)
+    """(B, C, P) running product along axis 1 (`_inclusive_scan`)."""
+    return _inclusive_scan(one_m, jnp.multiply)
 
 
 def _inclusive_sums(x: Array) -> jax.Array:
-    """(B, C, P) running sum along axis 1 (unrolled)."""
-    sums, run = [], None
-    for c in range(x.shape[1]):
-        run = x[:, c] if run is None else run + x[:, c]
-        sums.append(run)
-    return jnp.stack(sums, axis=1)
-
+    """(B, C, P) running sum along axis 1 (`_inclusive_scan`)."""
+    return _inclusive_scan(x, jnp.add)
 
 
 def _chunk_weights(run_log_t, last_tile, tiles, params, ntx: int, tile: int):

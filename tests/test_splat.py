@@ -154,6 +154,17 @@ def test_alpha_is_capped_at_099():
     assert float(out.alpha[15, 15]) == pytest.approx(0.99, rel=1e-6)
 
 
+@pytest.mark.parametrize("chunk", [1, 5, 16, 17, 48, 64, 96])
+def test_running_products_and_sums_equal_numpy(chunk):
+    # the compositor's two-level chains against NumPy's float64 cumulative product and sum,
+    # for chunk sizes that are, are not, and are several times a multiple of the block
+    x = np.random.default_rng(chunk).uniform(0.5, 1.0, (3, chunk, 7)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(splat._inclusive_products(jnp.asarray(x))),
+                               np.cumprod(x.astype(np.float64), axis=1), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(splat._inclusive_sums(jnp.asarray(x))),
+                               np.cumsum(x.astype(np.float64), axis=1), rtol=1e-6)
+
+
 def test_two_gaussians_composited_in_depth_order():
     red, green = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
     # listed far one first: the renderer must sort by depth
