@@ -42,48 +42,53 @@ def _unfinished(states: gmr.LoopState, config: gmr.GMRConfig) -> jax.Array:
 
 
 def resume_width(num_blocks: int) -> int:
-    """Blocks resumed together after the first pass (a power of two, static): the few
-    unconverged blocks of a batch run to the end in rounds of this many."""
+    """Blocks solved together in one round of `solve_frames` (a power of two, static):
+    narrow enough that the few slow blocks of a batch hold back few others."""
     return min(num_blocks, max(8, 1 << max(num_blocks // 16 - 1, 0).bit_length()))
 
 
 def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSettings,
                  chunk: int | None = None) -> gmr.LoopState:
-    """Run b blocks' loops to the end: `first_pass_iters` rounds for all, then the
-    unconverged ones `resume_width(b)` at a time (vmapped loops run as long as their
-    slowest block, so the stragglers must not hold the others back). Resuming from a
-    saved state gives the same result as one uninterrupted run.
+    """Run b blocks' loops to the end, `resume_width(b)` blocks at a time: each block first
+    gets `first_pass_iters` rounds, and the ones still unconverged after that run to the
+    end in later rounds (vmapped loops run as long as their slowest block, so the
+    stragglers must not hold the others back). One loop body serves both (it compiles
+    once), and resuming from a saved state gives the same result as one uninterrupted
+    run, so the schedule changes no block's result.
 
     Args:
       frames: `gmr.BlockFrame`s with a leading (b,) axis. keys: (b, 2) PRNG keys.
-      settings: static settings. chunk: blocks per vmapped step of the first pass
-        (`jax.lax.map`'s batch size; bounds memory), all at once if None.
+      settings: static settings. chunk: blocks per vmapped step of the initialisation and
+        at most per round (`jax.lax.map`'s batch size; bounds memory), None: no bound.
     """
     config, cap = settings.gmr, settings.first_pass_iters
     m = frames.used.shape[1]
 
-    def first_pass(args):
+    def start(args):
         frame, key = args
-        state = gmr.start_state(frame, gmr.initial_index(key, frame, m, config), config)
-        return gmr.iterate(frame, state, config, max_iters=cap)
+        return gmr.start_state(frame, gmr.initial_index(key, frame, m, config), config)
 
     b = keys.shape[0]
     if chunk is None or chunk >= b:
-        states = jax.vmap(lambda f, k: first_pass((f, k)))(frames, keys)
+        states = jax.vmap(lambda f, k: start((f, k)))(frames, keys)
     else:
-        states = jax.lax.map(first_pass, (frames, keys), batch_size=chunk)
-    width = resume_width(b)
+        states = jax.lax.map(start, (frames, keys), batch_size=chunk)
+    width = resume_width(b) if chunk is None else min(resume_width(b), chunk)
 
-    def resume(st: gmr.LoopState) -> gmr.LoopState:
-        # The first `width` unfinished blocks (finished ones fill the rest; for them
-        # `iterate` is a no-op), run to the end and written back.
-        _, pick = jax.lax.top_k(_unfinished(st, config).astype(jnp.float32), width)
-        sub = jax.vmap(lambda f, s: gmr.iterate(f, s, config))(
-            jax.tree_util.tree_map(lambda x: x[pick], frames),
-            jax.tree_util.tree_map(lambda x: x[pick], st))
+    def round_(st: gmr.LoopState) -> gmr.LoopState:
+        # The first `width` unfinished blocks, unstarted ones first (finished ones fill
+        # the rest; for them `iterate` is a no-op): unstarted ones stop after `cap`
+        # rounds, the others run to the end; written back.
+        unfinished = _unfinished(st, config)
+        priority = unfinished.astype(jnp.int32) * (1 + (st.iterations == 0))
+        _, pick = jax.lax.top_k(priority, width)
+        sub_states = jax.tree_util.tree_map(lambda x: x[pick], st)
+        limits = jnp.where(sub_states.iterations == 0, cap, config.max_iters)
+        sub = jax.vmap(lambda f, s, n: gmr.iterate(f, s, config, max_iters=n))(
+            jax.tree_util.tree_map(lambda x: x[pick], frames), sub_states, limits)
         return jax.tree_util.tree_map(lambda x, y: x.at[pick].set(y), st, sub)
 
-    return jax.lax.while_loop(lambda st: jnp.any(_unfinished(st, config)), resume, states)
+    return jax.lax.while_loop(lambda st: jnp.any(_unfinished(st, config)), round_, states)
 
 
 def fill_empty(frame: gmr.BlockFrame, result: gmr.BlockResult,
@@ -143,7 +148,8 @@ def reduce_rows(rows: Scene, mask: jax.Array, quotas: jax.Array, keys: jax.Array
       keys: (b, 2) PRNG keys of the blocks' initialisations.
       m: static component slots per block (>= max quota, <= s).
       settings: static settings (`ReduceConfig.solve_settings`).
-      chunk: blocks per vmapped step of the first pass (None: all at once).
+      chunk: blocks per vmapped step of the initialisation and at most per round of the
+        loops (None: no bound).
       colour_weight: () traced weight of the colour term, read when
         `settings.gmr.colour_weight` > 0 (None: that static weight).
 

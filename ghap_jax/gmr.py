@@ -550,13 +550,14 @@ def _within_tolerance(reference: jax.Array, objective: jax.Array,
 
 
 def iterate(frame: BlockFrame, state: LoopState, config: GMRConfig,
-            max_iters: int | None = None) -> LoopState:
+            max_iters: int | jax.Array | None = None) -> LoopState:
     """Run assignment/update rounds until converged or `max_iters` rounds in all.
 
-    `max_iters` (default `config.max_iters`) lets a caller stop early and resume later
-    from the returned state with the same result as one uninterrupted run.
+    `max_iters` (default `config.max_iters`; an int or a traced () int) lets a caller stop
+    early and resume later from the returned state with the same result as one
+    uninterrupted run.
     """
-    cap = config.max_iters if max_iters is None else min(max_iters, config.max_iters)
+    cap = config.max_iters if max_iters is None else jnp.minimum(max_iters, config.max_iters)
     m = frame.used.shape[0]
     rows = _rows(frame, config)
 

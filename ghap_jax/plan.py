@@ -57,9 +57,11 @@ class ReduceConfig:
       seed: seed of the random initialisation (one key per block is split from it).
       batch_size: at most this many blocks are solved together by the host driver
         (rounded down to a power of two; bounds peak memory and changes no result beyond
-        float rounding); `functional.reduce` vmaps its first pass in chunks of this many.
-      first_pass_iters: rounds every block gets before the few still unconverged are
-        resumed together (see `functional.solve_frames`). Changes no result.
+        float rounding); `functional.reduce` initialises in chunks of this many and solves at
+        most this many blocks per round.
+      first_pass_iters: rounds every block gets in its first turn; the few still
+        unconverged after it run to the end in later turns (see
+        `functional.solve_frames`). Changes no result.
       min_variance: absolute eigenvalue floor when turning covariances back into scales
         (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
         1e-7 of the largest eigenvalue always applies.
