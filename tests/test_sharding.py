@@ -1,4 +1,5 @@
-"""The block axis sharded over 4 CPU devices gives the same reduction as one device.
+"""The block axis sharded over 4 CPU devices gives the same reduction as one device, with
+fixed settings and with the default's choices.
 
 Every discrete choice (cluster donors, rounds per block, output count) is identical; the
 float results agree to rounding only, because XLA compiles different batch shapes with
@@ -40,6 +41,16 @@ for cost in ("frobenius", "kl"):
         covs=float(np.max(np.abs(np.asarray(covariances(a)) - np.asarray(covariances(b))) /
                           np.abs(np.asarray(covariances(b))).max(axis=(1, 2), keepdims=True))),
         objective=[ia.objective, ib.objective], count=a.count)
+# The default, with its choices (pruning share, colour weight traced, graded and ink
+# from one program): the same choices, rounds and count, floats to rounding.
+runs = [reduce(scene, ratio=0.1, config=ReduceConfig(shard=shard, batch_size=30))
+        for shard in (True, False)]
+(a, ia), (b, ib) = runs
+out["default"] = dict(
+    choice=[[i.prune, i.colour_weight, i.opacity] for i in (ia, ib)],
+    iterations=[ia.iterations_mean, ib.iterations_mean], count=[a.count, b.count],
+    **{name: float(np.abs(np.asarray(getattr(a, name)) - np.asarray(getattr(b, name))).max())
+       for name in ("means", "opacity_logits", "sh_dc")})
 print(json.dumps(out))
 """
 
@@ -58,3 +69,8 @@ def test_sharded_equals_single_device(tmp_path):
         assert r["iterations"][0] == r["iterations"][1], r
         assert r["means"] < 1e-6 and r["covs"] < 1e-4, r  # the donut is 0.2 across
         assert abs(r["objective"][0] - r["objective"][1]) <= 1e-6 * abs(r["objective"][1]), r
+    d = out["default"]
+    assert d["choice"][0] == d["choice"][1] and d["count"] == [4562, 4562], d
+    assert d["iterations"][0] == d["iterations"][1], d
+    # a donor or member moved would change colours by ~0.1 and logits by ~1
+    assert d["means"] < 1e-6 and d["sh_dc"] < 1e-5 and d["opacity_logits"] < 1e-3, d
