@@ -48,6 +48,7 @@ def test_reduce_weight_and_opacity_options(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert (report["weight"], report["opacity"], report["colour"]) == ("ink", "ink", "blend")
     assert report["frobenius_unit"] == 2.0
+    assert (report["prune"], report["pruned"], report["output_count"]) == (0.0, 0, 700)
     default = ReduceConfig()
     config = dataclasses.replace(default, weight="ink", opacity="ink", prune=0.0,
                                  gmr=dataclasses.replace(default.gmr, frobenius_unit=2.0))
@@ -77,9 +78,6 @@ def test_reduce_prune_option(tmp_path, capsys):
     assert report["opacity"] == "ink" and report["opacity_choice"] == []
     assert [(c["prune"], c["opacity"]) for c in report["choice"]] == [(0.05, "ink")] * 2
     assert report["colour_weight"] in {c["colour_weight"] for c in report["choice"]}
-    assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--prune", 0, "--force") == 0
-    report = json.loads(capsys.readouterr().out)
-    assert (report["prune"], report["pruned"], report["output_count"]) == (0.0, 0, 908)
     assert run("reduce", SH3, tmp_path / "bad.ply", "--ratio", 0.1, "--prune", 1.5) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "prune" in err[0]

@@ -28,11 +28,10 @@ if procs > 1:
 from ghap_jax.io import read_scene, write_ply
 from ghap_jax import ReduceConfig, reduce
 from ghap_jax import reduce_file
-config = ReduceConfig(batch_size=30)
-reduced, info = reduce(read_scene(src), ratio=0.1, config=config)
-write_ply(reduced, out + ".memory.ply")
-# the stream with one solve (no choice): the choices' sharding is the in-memory run's
+# one solve (no choice) in memory and streamed: the choices' sharding is test_sharding's
 one = ReduceConfig(batch_size=30, prune_choice=(), colour_choice=(), opacity_choice=())
+reduced, info = reduce(read_scene(src), ratio=0.1, config=one)
+write_ply(reduced, out + ".memory.ply")
 streamed = reduce_file(src, out + ".stream.ply", ratio=0.1, config=one)
 print(json.dumps(dict(devices=jax.device_count(), local=jax.local_device_count(),
                       processes=jax.process_count(), count=info.output_count,

@@ -20,6 +20,8 @@ from ghap_jax.scene import take
 # the pass and the colour choice on, one pruning share and opacity rule (those choices are
 # tested in test_visibility.py; streaming does not change them)
 SMALL_BATCHES = ReduceConfig(batch_size=48, prune_choice=(), opacity_choice=())
+# the pass and one solve: for the fallbacks, whose subject is which path runs
+ONE_SOLVE = ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())
 
 
 def _config(cost: str, base: ReduceConfig = SMALL_BATCHES) -> ReduceConfig:
@@ -128,8 +130,8 @@ def test_other_formats_fall_back_to_memory(tmp_path, src_suffix, out_suffix):
     else:
         write_scene(load(DONUT), src)
     got, want = tmp_path / f"streamed{out_suffix}", tmp_path / f"memory{out_suffix}"
-    info = driver.reduce_file(src, got, ratio=0.05)
-    ref_info, _ = _in_memory(src, want, ratio=0.05)
+    info = driver.reduce_file(src, got, ratio=0.05, config=ONE_SOLVE)
+    ref_info, _ = _in_memory(src, want, ratio=0.05, config=ONE_SOLVE)
     assert not info.streamed
     assert info.reduce.output_count == ref_info.output_count == 2_281
     assert got.read_bytes() == want.read_bytes()
@@ -140,8 +142,8 @@ def test_ascii_ply_falls_back_to_memory(tmp_path):
     plyfile.PlyData([plyfile.PlyElement.describe(_donut_rows(2_000), "vertex")],
                     text=True).write(str(src))
     got, want = tmp_path / "a.ply", tmp_path / "b.ply"
-    info = driver.reduce_file(src, got, count=200)
-    _in_memory(src, want, count=200)
+    info = driver.reduce_file(src, got, count=200, config=ONE_SOLVE)
+    _in_memory(src, want, count=200, config=ONE_SOLVE)
     assert not info.streamed and got.read_bytes() == want.read_bytes()
 
 
@@ -211,14 +213,15 @@ def test_progress_reports_every_block(tmp_path):
 
 
 def test_kl_default_config_on_biker_file_is_finite(tmp_path, biker_subset):
-    """Default settings, a file with a huge scale and +-1e30 opacity logits: finite output."""
+    """KL with moment updates, a file with a huge scale and +-1e30 opacity logits: finite
+    output (one solve; the default's choices on hostile values are test_hostile's)."""
     rows = plyfile.PlyData.read(str(biker_subset))["vertex"].data.copy()
     rows["scale_0"][5] = 1e30
     rows["opacity"][6], rows["opacity"][7] = 1e30, -1e30
     src = tmp_path / "hostile.ply"
     _write_rows(src, rows)
     got, want = tmp_path / "s.ply", tmp_path / "m.ply"
-    config = ReduceConfig(gmr=GMRConfig(cost="kl", covariance_update="moment"))
+    config = dataclasses.replace(ONE_SOLVE, gmr=GMRConfig(cost="kl", covariance_update="moment"))
     driver.reduce_file(src, got, ratio=0.1, config=config)
     _in_memory(src, want, ratio=0.1, config=config)
     assert got.read_bytes() == want.read_bytes()
