@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import DONUT, SH3
+from conftest import DONUT, ONE_SOLVE, SH3
 
 from ghap_jax import baselines, cli
 from ghap_jax.io import read_scene
@@ -58,7 +58,7 @@ def test_reduce_significance_reports_its_views(tmp_path, capsys):
 
 
 def test_ghap_reports_its_method(tmp_path, capsys):
-    assert run("reduce", SH3, tmp_path / "g.ply", "--count", 500, "--json") == 0
+    assert run("reduce", SH3, tmp_path / "g.ply", "--count", 500, "--json", *ONE_SOLVE) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["method"] == "ghap" and "iterations_mean" in report
 

@@ -5,7 +5,7 @@ The error cases and their exit codes run with --stream and --no-stream in test_c
 
 import json
 
-from conftest import DONUT
+from conftest import DONUT, ONE_SOLVE
 from test_cli import _nan_ply
 
 from ghap_jax import cli, driver, stream
@@ -13,11 +13,12 @@ from ghap_jax.io import read_scene
 
 
 def run(*argv):
-    """The CLI; GHAP reductions here fix the pruning share and the opacity rule (`--prune
-    0.02 --opacity graded`): streaming is the subject, and those choices are tested in
-    test_cli.py and test_visibility.py."""
+    """The CLI; GHAP reductions here fix the pruning share, the opacity rule and the colour
+    weight (`conftest.ONE_SOLVE`): streaming is the subject, and those choices are tested in
+    test_cli.py, test_visibility.py and (streamed) test_stream.py."""
     fixed = argv[0] == "reduce" and "--prune" not in argv and "--method" not in argv
-    extra = ["--prune", "0.02"] + ([] if "--opacity" in argv else ["--opacity", "graded"])
+    extra = [a for i in range(0, len(ONE_SOLVE), 2) if ONE_SOLVE[i] not in argv
+             for a in ONE_SOLVE[i:i + 2]]
     return cli.main([str(a) for a in argv] + (extra if fixed else []))
 
 

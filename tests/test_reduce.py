@@ -1,5 +1,6 @@
 """The reduction pipeline on real scenes: exact counts, determinism, appearance rules."""
 
+import dataclasses
 import types
 
 import jax
@@ -54,9 +55,13 @@ def test_impossible_requests(donut, bad):
 
 
 def test_same_seed_same_output_other_seed_differs(donut):
-    a, _ = R.reduce(donut, ratio=0.1, config=R.ReduceConfig(seed=1))
-    b, _ = R.reduce(donut, ratio=0.1, config=R.ReduceConfig(seed=1))
-    c, _ = R.reduce(donut, ratio=0.1, config=R.ReduceConfig(seed=2))
+    # one solve: the subject is the seed of the blocks' initialisation
+    def config(seed):
+        return dataclasses.replace(ONE_SOLVE, seed=seed)
+
+    a, _ = R.reduce(donut, ratio=0.1, config=config(1))
+    b, _ = R.reduce(donut, ratio=0.1, config=config(1))
+    c, _ = R.reduce(donut, ratio=0.1, config=config(2))
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert not np.array_equal(np.asarray(a.means), np.asarray(c.means))
