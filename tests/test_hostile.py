@@ -164,7 +164,7 @@ def test_zero_rotations_in_a_file(tmp_path):
     with pytest.raises(SceneFormatError, match="2 Gaussians with rotations with zero norm"):
         driver.reduce_file(src, out, ratio=0.1)
     assert not out.exists()
-    info = driver.reduce_file(src, out, ratio=0.1, on_invalid="drop")
+    info = driver.reduce_file(src, out, ratio=0.1, on_invalid="drop", config=CONFIGS["default"])
     assert info.dropped == 2 and info.reduce.input_count == N - 2  # 1e-30 is a rotation
 
 
