@@ -34,6 +34,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _OWN_XLA_CACHE = tempfile.mkdtemp(prefix="ghap-jax-tests-xla-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_XLA_CACHE
 
+from ghap_jax.plan import ReduceConfig  # noqa: E402 (after the cache settings above)
+
+# The same in the library: the pass on, its default share, rule and colour weight fixed.
+ONE_SOLVE_CONFIG = ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())
+
 
 def pytest_unconfigure(config):
     if _OWN_XLA_CACHE is not None and not hasattr(config, "workerinput"):

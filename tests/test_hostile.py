@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import plyfile
 import pytest
-from conftest import DONUT, load
+from conftest import DONUT, ONE_SOLVE_CONFIG, load
 
 from ghap_jax import driver
 from ghap_jax import ReduceConfig, reduce
@@ -35,7 +35,7 @@ N = 3_000
 # configurations test the merge itself and skip the pass (each pass compiles for its case)
 CONFIGS = {cost: ReduceConfig(gmr=GMRConfig(cost=cost, covariance_update="moment"), prune=0.0)
            for cost in ("frobenius", "kl")}
-CONFIGS["default"] = ReduceConfig(colour_choice=(), prune_choice=(), opacity_choice=())
+CONFIGS["default"] = ONE_SOLVE_CONFIG
 CONFIGS["ink"] = ReduceConfig(weight="ink", opacity="ink", prune=0.0)
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ghap_jax
-from conftest import DONUT, SH3, load
+from conftest import DONUT, ONE_SOLVE_CONFIG, SH3, load
 from ghap_jax import gmr, plan
 from ghap_jax.partition import PartitionConfig
 from ghap_jax.scene import Scene
@@ -18,9 +18,9 @@ R = types.SimpleNamespace(reduce=ghap_jax.reduce, ReduceConfig=ghap_jax.ReduceCo
                           block_quotas=plan.block_quotas)
 
 
-# One solve, no choice: the counts' subject is the quotas, and every candidate of the
-# default's choices is such a reduction (test_visibility); ratio 0.1 keeps the default.
-ONE_SOLVE = R.ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())
+# One solve, no choice (`ONE_SOLVE_CONFIG`): the counts' subject is the quotas, and every
+# candidate of the default's choices is such a reduction (test_visibility); ratio 0.1 keeps
+# the default.
 
 
 @pytest.mark.parametrize("path", [DONUT, SH3], ids=["donut", "sh3"])
@@ -28,7 +28,7 @@ ONE_SOLVE = R.ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())
                                     {"count": 1}, {"count": 4321}])
 def test_exact_output_count(path, amount):
     scene = load(path)
-    config = R.ReduceConfig() if amount == {"ratio": 0.1} else ONE_SOLVE
+    config = R.ReduceConfig() if amount == {"ratio": 0.1} else ONE_SOLVE_CONFIG
     out, info = R.reduce(scene, **amount, config=config)
     want = amount.get("count") or int(np.floor(amount["ratio"] * scene.count))
     assert out.count == info.output_count == want
@@ -56,12 +56,9 @@ def test_impossible_requests(donut, bad):
 
 def test_same_seed_same_output_other_seed_differs(donut):
     # one solve: the subject is the seed of the blocks' initialisation
-    def config(seed):
-        return dataclasses.replace(ONE_SOLVE, seed=seed)
-
-    a, _ = R.reduce(donut, ratio=0.1, config=config(1))
-    b, _ = R.reduce(donut, ratio=0.1, config=config(1))
-    c, _ = R.reduce(donut, ratio=0.1, config=config(2))
+    a, b, c = (R.reduce(donut, ratio=0.1,
+                        config=dataclasses.replace(ONE_SOLVE_CONFIG, seed=seed))[0]
+               for seed in (1, 1, 2))
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert not np.array_equal(np.asarray(a.means), np.asarray(c.means))

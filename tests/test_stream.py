@@ -10,7 +10,7 @@ import dataclasses
 import numpy as np
 import plyfile
 import pytest
-from conftest import BIKER, DONUT, SH3, load
+from conftest import BIKER, DONUT, ONE_SOLVE_CONFIG, SH3, load
 
 from ghap_jax import ReduceConfig, driver, reduce
 from ghap_jax.gmr import GMRConfig
@@ -20,8 +20,6 @@ from ghap_jax.scene import take
 # the pass and the colour choice on, one pruning share and opacity rule (those choices are
 # tested in test_visibility.py; streaming does not change them)
 SMALL_BATCHES = ReduceConfig(batch_size=48, prune_choice=(), opacity_choice=())
-# the pass and one solve: for the fallbacks, whose subject is which path runs
-ONE_SOLVE = ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())
 
 
 def _config(cost: str, base: ReduceConfig = SMALL_BATCHES) -> ReduceConfig:
@@ -130,8 +128,8 @@ def test_other_formats_fall_back_to_memory(tmp_path, src_suffix, out_suffix):
     else:
         write_scene(load(DONUT), src)
     got, want = tmp_path / f"streamed{out_suffix}", tmp_path / f"memory{out_suffix}"
-    info = driver.reduce_file(src, got, ratio=0.05, config=ONE_SOLVE)
-    ref_info, _ = _in_memory(src, want, ratio=0.05, config=ONE_SOLVE)
+    info = driver.reduce_file(src, got, ratio=0.05, config=ONE_SOLVE_CONFIG)
+    ref_info, _ = _in_memory(src, want, ratio=0.05, config=ONE_SOLVE_CONFIG)
     assert not info.streamed
     assert info.reduce.output_count == ref_info.output_count == 2_281
     assert got.read_bytes() == want.read_bytes()
@@ -142,8 +140,8 @@ def test_ascii_ply_falls_back_to_memory(tmp_path):
     plyfile.PlyData([plyfile.PlyElement.describe(_donut_rows(2_000), "vertex")],
                     text=True).write(str(src))
     got, want = tmp_path / "a.ply", tmp_path / "b.ply"
-    info = driver.reduce_file(src, got, count=200, config=ONE_SOLVE)
-    _in_memory(src, want, count=200, config=ONE_SOLVE)
+    info = driver.reduce_file(src, got, count=200, config=ONE_SOLVE_CONFIG)
+    _in_memory(src, want, count=200, config=ONE_SOLVE_CONFIG)
     assert not info.streamed and got.read_bytes() == want.read_bytes()
 
 
@@ -221,7 +219,7 @@ def test_kl_default_config_on_biker_file_is_finite(tmp_path, biker_subset):
     src = tmp_path / "hostile.ply"
     _write_rows(src, rows)
     got, want = tmp_path / "s.ply", tmp_path / "m.ply"
-    config = dataclasses.replace(ONE_SOLVE, gmr=GMRConfig(cost="kl", covariance_update="moment"))
+    config = dataclasses.replace(ONE_SOLVE_CONFIG, gmr=GMRConfig(cost="kl", covariance_update="moment"))
     driver.reduce_file(src, got, ratio=0.1, config=config)
     _in_memory(src, want, ratio=0.1, config=config)
     assert got.read_bytes() == want.read_bytes()
