@@ -87,19 +87,44 @@ def gaussian_window_1d(size: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> np
     return (g / g.sum()).astype(np.float32)
 
 
-def _filter(x: jax.Array, window: np.ndarray) -> jax.Array:
-    """Zero-padded "same" separable convolution of (C, H, W) planes with window x window."""
+FILTER_BLOCK = 64  # output samples per block of `_filter_last`
+
+
+@functools.lru_cache(maxsize=None)
+def _band(window: tuple[float, ...], block: int) -> np.ndarray:
+    """(block, block + k - 1) matrix whose row i holds the window at columns i .. i + k - 1:
+    one block of a "same" convolution as a matrix product."""
+    w = np.asarray(window, np.float32)
+    d = np.arange(block + w.size - 1)[None, :] - np.arange(block)[:, None]
+    return np.where((d >= 0) & (d < w.size), w[np.clip(d, 0, w.size - 1)], 0.0).astype(
+        np.float32)
+
+
+def _filter_last(x: jax.Array, window: np.ndarray) -> jax.Array:
+    """Zero-padded "same" convolution along the last axis of x with a symmetric window.
+
+    The axis is cut into blocks; each block's outputs are one small matrix product with its
+    inputs and the 2 * (k // 2) after them. On CPU this runs 10-40x faster than
+    `lax.conv_general_dilated` with one input channel (RESULTS.md, "Sixteenth session")."""
     k = window.shape[0]
     pad = k // 2
-    planes = x[:, None]  # (C, 1, H, W): channels as the batch
-    kh = jnp.asarray(window).reshape(1, 1, k, 1)
-    kw = jnp.asarray(window).reshape(1, 1, 1, k)
-    dn = ("NCHW", "OIHW", "NCHW")
-    out = jax.lax.conv_general_dilated(planes, kh, (1, 1), [(pad, pad), (0, 0)],
-                                       dimension_numbers=dn)
-    out = jax.lax.conv_general_dilated(out, kw, (1, 1), [(0, 0), (pad, pad)],
-                                       dimension_numbers=dn)
-    return out[:, 0]
+    n = x.shape[-1]
+    b = min(FILTER_BLOCK, max(n, 2 * pad))
+    nb = -(-n // b)
+    lead = x.shape[:-1]
+    xp = jnp.pad(x, [(0, 0)] * len(lead) + [(pad, nb * b - n + pad + b)])
+    main = xp[..., :nb * b].reshape(lead + (nb, b))
+    after = xp[..., b:b + nb * b].reshape(lead + (nb, b))[..., :2 * pad]
+    blocks = jnp.concatenate([main, after], -1)  # (..., nb, b + 2 pad)
+    band = jnp.asarray(_band(tuple(float(v) for v in window), b))
+    out = jnp.einsum("...bj,ij->...bi", blocks, band)
+    return out.reshape(lead + (nb * b,))[..., :n]
+
+
+def _filter(x: jax.Array, window: np.ndarray) -> jax.Array:
+    """Zero-padded "same" separable convolution of (C, H, W) planes with window x window."""
+    along_w = _filter_last(x, window)
+    return jnp.swapaxes(_filter_last(jnp.swapaxes(along_w, -1, -2), window), -1, -2)
 
 
 def ssim_map(image: Array, reference: Array, *, window_size: int = SSIM_WINDOW,

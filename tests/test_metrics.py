@@ -78,13 +78,26 @@ def _ssim_numpy(a, b):
     return float(np.mean(np.stack(out, -1)))
 
 
-@pytest.mark.parametrize("shape", [(32, 32, 3), (23, 40, 3), (16, 16, 1)])
+# (150, 70) and (5, 131): several blocks of `_filter_last`, and a side under the window
+@pytest.mark.parametrize("shape", [(32, 32, 3), (23, 40, 3), (16, 16, 1), (150, 70, 3),
+                                   (5, 131, 2)])
 def test_ssim_matches_numpy_reference(shape):
     a = _rand(shape, 2)
     b = np.clip(a + 0.15 * _rand(shape, 3) - 0.05, 0, 1).astype(np.float32)
     assert float(metrics.ssim(a, b)) == pytest.approx(_ssim_numpy(a, b), abs=1e-4)
     c = _rand(shape, 4)
     assert float(metrics.ssim(a, c)) == pytest.approx(_ssim_numpy(a, c), abs=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(2, 150, 70), (1, 5, 131), (3, 64, 64), (1, 12, 129)])
+def test_filter_matches_scipy_correlate(shape):
+    # the blocked matrix-product filter is a zero-padded "same" 2D correlation, pixel for pixel
+    x = _rand(shape, 8)
+    w = metrics.gaussian_window_1d()
+    want = np.stack([ndimage.correlate(p.astype(np.float64), np.outer(w, w), mode="constant")
+                     for p in x])
+    got = np.asarray(metrics._filter(jnp.asarray(x), w))
+    np.testing.assert_allclose(got, want, atol=2e-6)
 
 
 def test_jit_and_gradients():
