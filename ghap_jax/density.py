@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ghap_jax.prefix import prefix_sum
 from ghap_jax.scene import quat_to_rotmat
 
 Array = Any
@@ -173,7 +174,7 @@ def densify_and_prune(params: dict, active: Array, stats: DensityStats, key: jax
 
     # The k-th granted Gaussian (in slot order) gets the k-th free slot; n = dropped.
     free_slots = jnp.nonzero(~active, size=n, fill_value=n)[0]
-    dest = jnp.where(granted, free_slots[jnp.clip(jnp.cumsum(granted) - 1, 0, n - 1)], n)
+    dest = jnp.where(granted, free_slots[jnp.clip(prefix_sum(granted.astype(jnp.int32)) - 1, 0, n - 1)], n)
 
     child_a, child_b, child_scales = _split_children(params, key)
     moved = dict(params)  # what each granted Gaussian writes into its new slot

@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ghap_jax.prefix import prefix_sum
+
 
 @dataclasses.dataclass(frozen=True)
 class PartitionConfig:
@@ -79,8 +81,7 @@ def _partition_within_nodes(order: jax.Array, goes_left: jax.Array, positions: j
                             node_of_pos: jax.Array) -> jax.Array:
     """Stably move each node's left-going points to its front, the rest after `mids`."""
     left = goes_left[order]
-    # associative_scan beats jnp.cumsum (a reduce-window) by 2-3x on XLA:CPU.
-    cum_left = jax.lax.associative_scan(jnp.add, left.astype(jnp.int32))
+    cum_left = prefix_sum(left.astype(jnp.int32))
     start = starts[node_of_pos]
     rank_left = cum_left - jnp.where(start > 0, cum_left[jnp.maximum(start - 1, 0)], 0)
     rank_right = positions - start + 1 - rank_left

@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ghap_jax.cameras import Camera
+from ghap_jax.prefix import prefix_sum, segment_of_slot
 from ghap_jax.scene import Scene, covariances_from
 
 Array = Any
@@ -347,7 +348,7 @@ def count_needed(proj: Projected, camera: Camera, config: RenderConfig = RenderC
     on = (count > 0).astype(jnp.int32)
     diff = diff.at[y0, x0].add(on).at[y0, x1 + 1].add(-on)
     diff = diff.at[y1 + 1, x0].add(-on).at[y1 + 1, x1 + 1].add(on)
-    per_tile = jnp.cumsum(jnp.cumsum(diff, 0), 1)[:nty, :ntx]
+    per_tile = jnp.cumsum(jnp.cumsum(diff, 0), 1)[:nty, :ntx]  # small: cumsum compiles faster
     chunks = jnp.sum((per_tile + config.chunk_size - 1) // config.chunk_size)
     return jnp.stack([jnp.sum(count), chunks]).astype(jnp.int32)
 
@@ -384,10 +385,10 @@ def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
     key = jnp.where(count > 0, depth, jnp.inf)
     order = jnp.argsort(key, stable=True)
     cnt_sorted = count[order]
-    ends = jnp.cumsum(cnt_sorted)
+    ends = prefix_sum(cnt_sorted)
     total = ends[-1]
     slot = jnp.arange(M, dtype=jnp.int32)
-    rank = jnp.repeat(jnp.arange(n, dtype=jnp.int32), cnt_sorted, total_repeat_length=M)
+    rank = segment_of_slot(ends, M)
     rank = jnp.where(slot < total, rank, n - 1)
     local = slot - (ends[rank] - cnt_sorted[rank])
     g = order[rank]
@@ -406,13 +407,12 @@ def bin_tiles(proj: Projected, camera: Camera, capacity: Capacity,
         tile_sorted, g_sorted = jax.lax.sort((tile, g.astype(jnp.int32)), num_keys=1,
                                              is_stable=True)
     per_tile = jnp.zeros(n_tiles + 1, jnp.int32).at[tile_sorted].add(1)[:n_tiles]
-    tile_start = jnp.cumsum(per_tile) - per_tile
+    tile_start = prefix_sum(per_tile) - per_tile
     chunks_per_tile = (per_tile + C - 1) // C
-    chunk_ends = jnp.cumsum(chunks_per_tile)
+    chunk_ends = prefix_sum(chunks_per_tile)
     n_chunks = chunk_ends[-1]
     cslot = jnp.arange(K, dtype=jnp.int32)
-    ctile = jnp.repeat(jnp.arange(n_tiles, dtype=jnp.int32), chunks_per_tile,
-                       total_repeat_length=K)
+    ctile = segment_of_slot(chunk_ends, K)
     ctile = jnp.where(cslot < n_chunks, ctile, 0)
     local_chunk = cslot - (chunk_ends[ctile] - chunks_per_tile[ctile])
     start = tile_start[ctile] + local_chunk * C
