@@ -2,6 +2,7 @@
 
 from ghap_jax import baselines, functional, gmr, partition
 from ghap_jax.baselines import BaselineConfig, BaselineInfo, prune
+from ghap_jax.cpu_flags import use_fast_compile
 from ghap_jax.gmr import GMRConfig
 from ghap_jax.io import SceneFormatError, read_ply, read_scene, read_splat, write_ply, write_scene
 from ghap_jax.partition import PartitionConfig
@@ -45,6 +46,7 @@ __all__ = [
     "rotmat_to_quat",
     "scale_rotation_from_covariances",
     "take",
+    "use_fast_compile",
     "write_ply",
     "write_scene",
 ]

@@ -35,6 +35,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_XLA_CACHE
 
 from ghap_jax.plan import ReduceConfig  # noqa: E402 (after the cache settings above)
+from ghap_jax.cpu_flags import use_fast_compile  # noqa: E402
+
+# The command line's XLA:CPU flags for the whole run (workers and CLI subprocesses inherit
+# them; JAX has not started its backend yet): the same compiles as users get, 35-45% faster.
+use_fast_compile()
 
 # The same in the library: the pass on, its default share, rule and colour weight fixed.
 ONE_SOLVE_CONFIG = ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())

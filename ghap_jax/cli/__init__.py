@@ -39,6 +39,7 @@ from ghap_jax.cli._common import (
     enable_compilation_cache,
     guarded,
 )
+from ghap_jax.cpu_flags import use_fast_compile
 
 COMMANDS = (info, reduce, convert, refine, compact, eval_command, render, report, demo, lod,
             train)
@@ -69,5 +70,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as err:
         print(f"ghap-jax: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    use_fast_compile()  # before JAX starts its backend (ghap_jax/cpu_flags.py)
     enable_compilation_cache()
     return guarded(args.run, args)
