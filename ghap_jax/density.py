@@ -174,7 +174,8 @@ def densify_and_prune(params: dict, active: Array, stats: DensityStats, key: jax
 
     # The k-th granted Gaussian (in slot order) gets the k-th free slot; n = dropped.
     free_slots = jnp.nonzero(~active, size=n, fill_value=n)[0]
-    dest = jnp.where(granted, free_slots[jnp.clip(prefix_sum(granted.astype(jnp.int32)) - 1, 0, n - 1)], n)
+    kth = prefix_sum(granted.astype(jnp.int32)) - 1
+    dest = jnp.where(granted, free_slots[jnp.clip(kth, 0, n - 1)], n)
 
     child_a, child_b, child_scales = _split_children(params, key)
     moved = dict(params)  # what each granted Gaussian writes into its new slot
