@@ -11,6 +11,14 @@ The reduced scene, the teacher renders and the reduced scene's scores are comput
 scene and kept in `--cache` (pickles; default a temporary folder), so variants cost only
 their refinement and one scoring pass.
 
+Two diagnostics of what limits the gain (not rigs `compact` uses):
+- the rig kind "cross" trains on the cross-family rig's own cells drawn with another seed
+  (2000; the scored cells use 1000): what the refinement reaches when it trains on the
+  very kinds of view it is scored on;
+- `--dilation D` renders the teacher, the training views and the scores with D px^2 added
+  to every 2D covariance instead of the renderer's 0.3 (the reduced scene is the default
+  one either way), to see how much of a cross-size loss comes from that convention.
+
   PYTHONPATH=. python benchmarks/bench_crossrig.py --scenes donut --variants orbit sampled
 """
 
@@ -34,7 +42,8 @@ from bench_quality import SCENES  # noqa: E402  (the same scene files)
 
 def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]:
     """(training rig kind, RefineConfig changes, use validation) of a variant named
-    KIND[+MOD...]: KIND is "orbit", "sampled" (the default sampled rig) or "sampled" with
+    KIND[+MOD...]: KIND is "orbit", "cross" (the cross-family cells, another seed),
+    "sampled" (the default sampled rig) or "sampled" with
     suffixes "-lK" (K image sizes, `RigConfig.levels`), "-sLO" (smallest image size LO x
     the resolution, `RigConfig.scale_range[0]`), "-zHI" (widest framing HI,
     `RigConfig.zoom_range[1]`) and "-t" / "-r" (cameras spread evenly, the default since the
@@ -54,7 +63,7 @@ def variant_settings(name: str, resolution: int = 256) -> tuple[str, dict, bool]
                  "anchor": {"anchor_weight": 1.0}, "val": {"eval_every": 50},
                  "crop": {"crop": resolution}, "b2": {"batch": 2}}
     kind, *mods = name.split("+")
-    rig_pattern = r"orbit|sampled(-l[1-9][0-9]*)?(-s[0-9.]+)?(-z[0-9.]+)?(-t|-r)?"
+    rig_pattern = r"orbit|cross|sampled(-l[1-9][0-9]*)?(-s[0-9.]+)?(-z[0-9.]+)?(-t|-r)?"
     if (not re.fullmatch(rig_pattern, kind)
             or any(m not in modifiers for m in mods)):
         raise ValueError(f"unknown variant {name!r}")
@@ -74,7 +83,13 @@ def _variant(name: str) -> str:
 
 def cache_path(args, scene_name: str, suffix: str) -> Path:
     """`<cache>/<scene>_r<ratio>_res<resolution>_<suffix>.pkl`: one file this script keeps
-    (`crossrig_orbits.py` and `fig_compact.py` read them back with `load_cached`)."""
+    (`crossrig_orbits.py` and `fig_compact.py` read them back with `load_cached`); renders
+    at a `--dilation` other than the renderer's carry it in the name."""
+    from ghap_jax.splat import RenderConfig
+
+    dilation = getattr(args, "dilation", RenderConfig().dilation)
+    if dilation != RenderConfig().dilation and suffix != "reduced":
+        suffix = f"dil{dilation:g}_{suffix}"
     return Path(args.cache) / f"{scene_name}_r{args.ratio}_res{args.resolution}_{suffix}.pkl"
 
 
@@ -114,7 +129,7 @@ def rig_config(kind: str, resolution: int):
 
 def _rig_key(kind: str, resolution: int) -> str:
     """The cache name of a rig kind, resolved against today's defaults."""
-    if kind == "orbit":
+    if kind in ("orbit", "cross"):
         return kind
     cfg = rig_config(kind, resolution)
     base = type(cfg)(resolution=resolution)
@@ -134,7 +149,20 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
     from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
     from ghap_jax.driver import reduce
-    from ghap_jax.refine import evaluate_groups, teacher_rig_views, teacher_views
+    from ghap_jax.refine import evaluate_groups, teacher_rigs_views, teacher_views
+    from ghap_jax.splat import RenderConfig
+
+    look = RenderConfig(dilation=args.dilation)
+    res = args.resolution
+
+    def teacher_rig_views(scene, rig):
+        return teacher_rigs_views(scene, [rig], config=look)[0]
+
+    def cross_views(scene, per_cell, seed):
+        """Every cell of the cross-family rig drawn with `seed`, as one list of views."""
+        rig = rigs.cross_family_rig(scene, per_cell, res, seed=seed)
+        return [v for g in teacher_rigs_views(scene, list(rig.values()), config=look)
+                for v in g]
 
     Path(args.cache).mkdir(parents=True, exist_ok=True)
     full = None
@@ -147,15 +175,17 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
 
     reduced = _cached(cache_path(args, scene_name, "reduced"),
                       lambda: reduce(full_scene(), ratio=args.ratio)[0])
-    res = args.resolution
 
     def train_rigs():
         f = full_scene()
         if kind == "orbit":
             return {"train": [teacher_views(f, orbit_cameras(f, args.views, res, res,
-                                                             seed=0).cameras)],
+                                                             seed=0).cameras, config=look)],
                     "same": [teacher_views(f, orbit_cameras(f, args.heldout, res, res,
-                                                            seed=1).cameras)]}
+                                                            seed=1).cameras, config=look)]}
+        if kind == "cross":  # 6 cells: 3 sizes x 2 framings
+            return {"train": cross_views(f, max(1, args.views // 6), 2000),
+                    "same": cross_views(f, max(1, args.heldout // 6), 3000)}
         cfg = rig_config(kind, res)
         val_cfg = rigs.RigConfig(resolution=res, fov_range_deg=(20, 85), zoom_range=(0.3, 1.3))
         return {"train": teacher_rig_views(f, rigs.sample_rig(f, args.views, cfg,
@@ -174,9 +204,10 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
     cells = {"same-family": views["same"], **cross}
     before = _cached(cache_path(args, scene_name, f"{rig}_v{args.views}_cross{args.per_cell}"
                                                   "_before"),
-                     lambda: {k: evaluate_groups(reduced, g).psnr for k, g in cells.items()})
+                     lambda: {k: evaluate_groups(reduced, g, config=look).psnr
+                              for k, g in cells.items()})
     return {"reduced": reduced, "views": views, "cells": cells, "before": before,
-            "teacher_s": time.perf_counter() - t0}
+            "teacher_s": time.perf_counter() - t0, "look": look}
 
 
 def run(scene_name: str, variant: str, args) -> dict:
@@ -184,7 +215,9 @@ def run(scene_name: str, variant: str, args) -> dict:
 
     kind, changes, use_val = variant_settings(variant, args.resolution)
     data = scene_data(scene_name, kind, args)
-    config = dataclasses.replace(RefineConfig(steps=args.steps, eval_every=0), **changes)
+    base = RefineConfig(steps=args.steps, eval_every=0)
+    config = dataclasses.replace(base, render=dataclasses.replace(
+        base.render, dilation=args.dilation), **changes)
     t0 = time.perf_counter()
     refined, hist = refine_views(data["reduced"], data["views"]["train"], config,
                                  validation=data["views"].get("validation") if use_val
@@ -194,11 +227,12 @@ def run(scene_name: str, variant: str, args) -> dict:
         pickle.dump(refined, f)  # for benchmarks/fig_compact.py
     row = {"scene": scene_name, "variant": variant, "ratio": args.ratio, "steps": args.steps,
            "views": args.views, "resolution": args.resolution, "rig_seed": args.rig_seed,
+           "dilation": args.dilation,
            "gaussians": int(data["reduced"].means.shape[0]),
            "teacher_s": round(data["teacher_s"], 1), "refine_s": round(t_refine, 1),
            "best_step": hist.best_step, "cells": {}}
     for name, groups in data["cells"].items():
-        after = evaluate_groups(refined, groups).psnr
+        after = evaluate_groups(refined, groups, config=data["look"]).psnr
         row["cells"][name] = [round(data["before"][name], 3), round(after, 3)]
     gains = [a - b for name, (b, a) in row["cells"].items() if name != "same-family"]
     row["cross_gain_min"], row["cross_gain_mean"] = (round(min(gains), 3),
@@ -220,6 +254,9 @@ def main() -> None:
     p.add_argument("--rig-seed", type=int, default=0,
                    help="seed of the sampled training rig (not 1 or 7: the held-out and "
                         "validation rigs' seeds), to see how much a cell moves with the rig")
+    p.add_argument("--dilation", type=float, default=0.3,
+                   help="px^2 added to every 2D covariance in every render (a diagnostic; "
+                        "the renderer's and every viewer's convention is 0.3)")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "bench_crossrig"),
                    help="folder keeping the reduced scenes and teacher renders")
     args = p.parse_args()

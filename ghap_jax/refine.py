@@ -734,6 +734,7 @@ def evaluate(scene: Scene, views: Views, *, background: Sequence[float] = (0.0, 
 
 def evaluate_groups(scene: Scene, groups: "ViewGroups", *,
                     background: Sequence[float] = (0.0, 0.0, 0.0),
+                    config: splat.RenderConfig = splat.RenderConfig(),
                     with_lpips: bool = False,
                     capacities: Capacities | None = None) -> Scores:
     """`evaluate` over one or more `Views` groups: every score averaged over all views.
@@ -744,9 +745,9 @@ def evaluate_groups(scene: Scene, groups: "ViewGroups", *,
     if not groups:
         raise ValueError("no views to score")
     if capacities is None:
-        capacities = group_capacities(scene, groups)
+        capacities = group_capacities(scene, groups, config)
     rendered = render_groups(scene, [g.cameras for g in groups], background=background,
-                             capacities=capacities)
+                             config=config, capacities=capacities)
     scores = [(score_images(images, g, with_lpips=with_lpips), len(g))
               for (images, _), g in zip(rendered, groups)]
     return average_scores(scores, with_lpips)

@@ -303,3 +303,21 @@ def test_same_size_batches_by_hand():
     assert got == [0, 1, 3, 4, 2, 0, 1, 3, 1, 4]
     assert sorted(got) == sorted(entries)
     assert R.same_size_batches(entries, group_of, 1) == entries
+
+
+def test_evaluate_groups_renders_with_the_given_config(donut_setup):
+    small, train, held = donut_setup
+    sharp = R.splat.RenderConfig(dilation=0.0)
+    halves = [R.Views(train.images[:6], train.cameras[:6]),
+              R.Views(train.images[6:], train.cameras[6:])]
+    got = R.evaluate_groups(small, halves, config=sharp).psnr
+    # views equally many per group: the mean over all views is the mean of the groups
+    parts = [R.evaluate(small, v, config=sharp).psnr for v in halves]
+    assert got == pytest.approx(np.mean(parts), abs=1e-4)
+    # and by hand: PSNR of each view's render without the 0.3 px^2 dilation, averaged
+    by_hand = []
+    for image, cam in zip(train.images, train.cameras):
+        out = np.asarray(R.splat.render(small, cam, config=sharp).image, np.float64)
+        by_hand.append(-10 * np.log10(np.mean((out - image) ** 2)))
+    assert got == pytest.approx(np.mean(by_hand), abs=1e-3)
+    assert abs(got - R.evaluate_groups(small, halves).psnr) > 0.01  # the config is used
