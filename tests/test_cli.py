@@ -162,6 +162,10 @@ def test_disk_full_is_a_data_error_and_leaves_nothing(tmp_path, capsys, stream):
 
     src, out = tmp_path / "in.ply", tmp_path / "out.ply"
     _small_ply(src)
+    # compile first: under the limit JAX could not store the programs in the persistent
+    # cache either (a warning, "Error writing persistent compilation cache entry")
+    assert run("reduce", src, out, "--count", 50, "--prune", 0, stream) == 0
+    out.unlink()
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
     resource.setrlimit(resource.RLIMIT_FSIZE, (2_048, hard))  # the 50-Gaussian output: 12 KB
     try:
