@@ -152,16 +152,16 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
     from ghap_jax.refine import evaluate_groups, teacher_rigs_views, teacher_views
     from ghap_jax.splat import RenderConfig
 
-    look = RenderConfig(dilation=args.dilation)
+    dilated = RenderConfig(dilation=args.dilation)
     res = args.resolution
 
     def teacher_rig_views(scene, rig):
-        return teacher_rigs_views(scene, [rig], config=look)[0]
+        return teacher_rigs_views(scene, [rig], config=dilated)[0]
 
     def cross_views(scene, per_cell, seed):
         """Every cell of the cross-family rig drawn with `seed`, as one list of views."""
         rig = rigs.cross_family_rig(scene, per_cell, res, seed=seed)
-        return [v for g in teacher_rigs_views(scene, list(rig.values()), config=look)
+        return [v for g in teacher_rigs_views(scene, list(rig.values()), config=dilated)
                 for v in g]
 
     Path(args.cache).mkdir(parents=True, exist_ok=True)
@@ -180,9 +180,9 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
         f = full_scene()
         if kind == "orbit":
             return {"train": [teacher_views(f, orbit_cameras(f, args.views, res, res,
-                                                             seed=0).cameras, config=look)],
+                                                             seed=0).cameras, config=dilated)],
                     "same": [teacher_views(f, orbit_cameras(f, args.heldout, res, res,
-                                                            seed=1).cameras, config=look)]}
+                                                            seed=1).cameras, config=dilated)]}
         if kind == "cross":  # 6 cells: 3 sizes x 2 framings
             return {"train": cross_views(f, max(1, args.views // 6), 2000),
                     "same": cross_views(f, max(1, args.heldout // 6), 3000)}
@@ -204,10 +204,10 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
     cells = {"same-family": views["same"], **cross}
     before = _cached(cache_path(args, scene_name, f"{rig}_v{args.views}_cross{args.per_cell}"
                                                   "_before"),
-                     lambda: {k: evaluate_groups(reduced, g, config=look).psnr
+                     lambda: {k: evaluate_groups(reduced, g, config=dilated).psnr
                               for k, g in cells.items()})
     return {"reduced": reduced, "views": views, "cells": cells, "before": before,
-            "teacher_s": time.perf_counter() - t0, "look": look}
+            "teacher_s": time.perf_counter() - t0, "dilated": dilated}
 
 
 def run(scene_name: str, variant: str, args) -> dict:
@@ -232,7 +232,7 @@ def run(scene_name: str, variant: str, args) -> dict:
            "teacher_s": round(data["teacher_s"], 1), "refine_s": round(t_refine, 1),
            "best_step": hist.best_step, "cells": {}}
     for name, groups in data["cells"].items():
-        after = evaluate_groups(refined, groups, config=data["look"]).psnr
+        after = evaluate_groups(refined, groups, config=data["dilated"]).psnr
         row["cells"][name] = [round(data["before"][name], 3), round(after, 3)]
     gains = [a - b for name, (b, a) in row["cells"].items() if name != "same-family"]
     row["cross_gain_min"], row["cross_gain_mean"] = (round(min(gains), 3),
@@ -256,7 +256,7 @@ def main() -> None:
                         "validation rigs' seeds), to see how much a cell moves with the rig")
     p.add_argument("--dilation", type=float, default=0.3,
                    help="px^2 added to every 2D covariance in every render (a diagnostic; "
-                        "the renderer's and every viewer's convention is 0.3)")
+                        "the renderer's convention, ALGORITHM.md, is 0.3)")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "bench_crossrig"),
                    help="folder keeping the reduced scenes and teacher renders")
     args = p.parse_args()
