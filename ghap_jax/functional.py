@@ -61,6 +61,8 @@ def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSetting
       settings: static settings. chunk: blocks per vmapped step of the initialisation and
         at most per round (`jax.lax.map`'s batch size; bounds memory), None: no bound.
     """
+    if settings.restarts > 1:
+        return _best_of_starts(frames, keys, settings, chunk)
     config, cap = settings.gmr, settings.first_pass_iters
     m = frames.used.shape[1]
 
@@ -89,6 +91,19 @@ def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSetting
         return jax.tree_util.tree_map(lambda x, y: x.at[pick].set(y), st, sub)
 
     return jax.lax.while_loop(lambda st: jnp.any(_unfinished(st, config)), round_, states)
+
+
+def _best_of_starts(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSettings,
+                    chunk: int | None) -> gmr.LoopState:
+    """`solve_frames` from `settings.restarts` starts per block (keys split from each
+    block's own), keeping per block the loop that ends with the lowest objective (ties:
+    the first start)."""
+    r, b = settings.restarts, keys.shape[0]
+    starts = jax.vmap(lambda k: jax.random.split(k, r))(keys).reshape(b * r, -1)
+    tiled = jax.tree_util.tree_map(lambda x: jnp.repeat(x, r, axis=0), frames)
+    states = solve_frames(tiled, starts, settings._replace(restarts=1), chunk)
+    best = jnp.argmin(states.previous.reshape(b, r), axis=1)
+    return jax.tree_util.tree_map(lambda x: x[jnp.arange(b) * r + best], states)
 
 
 def fill_empty(frame: gmr.BlockFrame, result: gmr.BlockResult,

@@ -62,6 +62,11 @@ class ReduceConfig:
       first_pass_iters: rounds every block gets in its first turn; the few still
         unconverged after it run to the end in later turns (see
         `functional.solve_frames`). Changes no result.
+      restarts: starts per block: each block is solved from this many k-means++ starts
+        (keys split from its own) and keeps the one that ends with the lowest block
+        objective. 1 (the default): one start, the earlier results. More costs that many
+        times the solver's work; on SH-3 the seed of one start moves a fraction's
+        cross-family mean by up to 0.7 dB (benchmarks/RESULTS.md, "Eighteenth session").
       min_variance: absolute eigenvalue floor when turning covariances back into scales
         (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
         1e-7 of the largest eigenvalue always applies.
@@ -126,6 +131,7 @@ class ReduceConfig:
     seed: int = 0
     batch_size: int = 256
     first_pass_iters: int = 12
+    restarts: int = 1
     min_variance: float = 0.0
     min_weight: float = 1e-6
     shard: bool = True
@@ -150,6 +156,8 @@ class ReduceConfig:
             raise ValueError(f"allocation must be 'size' or 'error', got {self.allocation!r}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
+        if int(self.restarts) != self.restarts or self.restarts < 1:
+            raise ValueError(f"restarts must be a positive integer, got {self.restarts}")
         if self.first_pass_iters < 1:
             raise ValueError(f"first_pass_iters must be positive, got {self.first_pass_iters}")
         if not 0.0 <= self.prune < 1.0:
@@ -214,7 +222,7 @@ class ReduceConfig:
         """The fields the jitted solve-and-appearance program reads (its static part)."""
         return SolveSettings(self.gmr, min(self.first_pass_iters, self.gmr.max_iters),
                              self.min_weight, self.colour, self.opacity, self.weight,
-                             self.min_variance)
+                             self.min_variance, restarts=int(self.restarts))
 
 
 class SolveSettings(NamedTuple):
@@ -228,6 +236,7 @@ class SolveSettings(NamedTuple):
     weight: str
     min_variance: float
     alternatives: tuple[str, ...] = ()  # opacity rules computed beside `opacity`
+    restarts: int = 1  # starts per block, the lowest final objective kept
 
     @property
     def rules(self) -> tuple[str, ...]:

@@ -152,3 +152,37 @@ def test_axis_orders_in_jit_equal_the_host_presort():
     means[100:110, 0], means[110:120, 0] = -0.0, 0.0
     got = jax.jit(functional.axis_orders)(means)
     np.testing.assert_array_equal(np.asarray(got), gj.partition.axis_orders(means))
+
+
+def test_restarts_keep_each_blocks_lowest_objective():
+    """Best of 3 starts per block: each block's loop is the one of its three single-start
+    runs (keys split from its own) that ends with the lowest objective."""
+    rng = np.random.default_rng(0)
+    b, s, m, r = 5, 32, 6, 3
+    x = rng.normal(size=(b, s, 3)).astype(np.float32)
+    covs = np.tile(np.eye(3, dtype=np.float32) * 0.05, (b, s, 1, 1))
+    w = rng.uniform(0.1, 1.0, (b, s)).astype(np.float32)
+    base = CONFIG.solve_settings
+    config = base.gmr
+    frames = jax.vmap(lambda *a: gj.gmr.block_frame(*a, m, config))(
+        x, covs, w, jnp.ones((b, s), bool), jnp.full((b,), m, jnp.int32))
+    keys = jax.random.split(jax.random.PRNGKey(3), b)
+    best = functional.solve_frames(frames, keys, base._replace(restarts=r))
+    split = jax.vmap(lambda k: jax.random.split(k, r))(keys)  # (b, r, 2)
+    singles = [functional.solve_frames(frames, split[:, i], base) for i in range(r)]
+    objectives = np.stack([np.asarray(st.previous) for st in singles], 1)  # (b, r)
+    assert np.ptp(objectives, axis=1).max() > 0  # the starts do end differently
+    pick = np.argmin(objectives, axis=1)
+    # (close, not equal: the tiled solve vmaps b * r blocks at once, the singles b)
+    np.testing.assert_allclose(np.asarray(best.previous), objectives.min(1), rtol=1e-5)
+    for k in range(b):
+        np.testing.assert_allclose(np.asarray(best.means[k]),
+                                   np.asarray(singles[pick[k]].means[k]), rtol=1e-5, atol=1e-6)
+
+
+def test_restarts_must_be_a_positive_integer():
+    for bad in (0, -1, 1.5):
+        with pytest.raises(ValueError, match="restarts"):
+            gj.ReduceConfig(restarts=bad)
+    out, _ = gj.reduce(load(SH3), count=COUNT, config=dataclasses.replace(CONFIG, restarts=2))
+    assert out.count == COUNT
