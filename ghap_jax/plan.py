@@ -64,8 +64,8 @@ class ReduceConfig:
         `functional.solve_frames`). Changes no result.
       restarts: starts per block: each block is solved from this many initialisations
         (`gmr.init`, k-means++ here; keys split from the block's own) and keeps the one
-        that ends with the lowest block objective. 1 (the default): one start, the earlier results. More costs that many
-        times the solver's work; on SH-3 the seed of one start moves a fraction's
+        that ends with the lowest block objective. 1 (the default): one start, the earlier
+        results. More costs that many times the solver's work; on SH-3 the seed of one start moves a fraction's
         cross-family mean by up to 0.7 dB (benchmarks/RESULTS.md, "Eighteenth session").
       min_variance: absolute eigenvalue floor when turning covariances back into scales
         (the reference uses 1e-6, which swells small-unit scenes); a relative floor of

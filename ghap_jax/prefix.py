@@ -5,8 +5,9 @@ length): about 0.25 s of compile time each, and a renderer's binning has four of
 two `jnp.repeat`s (each a scatter and another cumulative sum). `prefix_sum` is two small
 `fori_loop`s instead, Hillis-Steele doubling steps within rows of `ROW` elements and then
 over the rows' totals: about half the compile time, and 1.4-4x faster to run (45k-4M int32
-elements, one core; `benchmarks/bench_prefix.py`). For integers the result equals `jnp.cumsum` exactly; for floats the
-additions happen in another order, so it differs by rounding.
+elements, one core; `benchmarks/bench_prefix.py`). For integers the result equals
+`jnp.cumsum` exactly; for floats the additions happen in another order, so it differs by
+rounding.
 """
 
 from __future__ import annotations

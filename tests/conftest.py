@@ -41,6 +41,13 @@ from ghap_jax.cpu_flags import use_fast_compile  # noqa: E402
 # them; JAX has not started its backend yet): the same compiles as users get, 35-45% faster.
 use_fast_compile()
 
+
+def with_host_devices(count: int) -> str:
+    """This run's XLA_FLAGS (conftest's above included) plus `count` host CPU devices, for a
+    subprocess that must compile as the rest of the run does."""
+    return f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}"
+
+
 # The same in the library: the pass on, its default share, rule and colour weight fixed.
 ONE_SOLVE_CONFIG = ReduceConfig(prune_choice=(), colour_choice=(), opacity_choice=())
 

@@ -180,7 +180,7 @@ def test_restarts_keep_each_blocks_lowest_objective():
                                    np.asarray(singles[pick[k]].means[k]), rtol=1e-5, atol=1e-6)
 
 
-def test_restarts_must_be_a_positive_integer():
+def test_restarts_are_validated_and_keep_the_count():
     for bad in (0, -1, 1.5):
         with pytest.raises(ValueError, match="restarts"):
             gj.ReduceConfig(restarts=bad)

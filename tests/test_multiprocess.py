@@ -14,7 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import DONUT
+from conftest import DONUT, with_host_devices
 
 SCRIPT = r"""
 import json, sys
@@ -73,8 +73,8 @@ def test_two_processes_equal_one_process_with_two_devices(tmp_path):
     for report in reports:
         assert report == _report(devices=2, local=1, processes=2)
     # the same XLA flags as the ranks (conftest's), plus the two devices
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
-    single = _finish(_start([0, 0, 1, DONUT, tmp_path / "single"], {"XLA_FLAGS": flags}))
+    single = _finish(_start([0, 0, 1, DONUT, tmp_path / "single"],
+                            {"XLA_FLAGS": with_host_devices(2)}))
     assert single == _report(devices=2, local=2, processes=1)
     for kind in ("memory", "stream"):
         want = (tmp_path / f"single.{kind}.ply").read_bytes()

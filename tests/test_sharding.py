@@ -12,7 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import DONUT
+from conftest import DONUT, with_host_devices
 
 SCRIPT = r"""
 import json, sys
@@ -56,9 +56,7 @@ print(json.dumps(out))
 
 
 def test_sharded_equals_single_device(tmp_path):
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
-    env = {**os.environ, "XLA_FLAGS": flags,
-           "JAX_PLATFORMS": "cpu"}
+    env = {**os.environ, "XLA_FLAGS": with_host_devices(4), "JAX_PLATFORMS": "cpu"}
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(DONUT)], capture_output=True,
                           text=True, timeout=600, env=env, cwd=root)
