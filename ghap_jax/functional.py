@@ -11,7 +11,7 @@ program. Both are built from gmr's `block_frame` / `start_state` / `iterate` / `
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +47,23 @@ def resume_width(num_blocks: int) -> int:
     return min(num_blocks, max(8, 1 << max(num_blocks // 16 - 1, 0).bit_length()))
 
 
+def map_in_chunks(fn: Callable, xs: Any, chunk: int) -> Any:
+    """`jax.lax.map(fn, xs, batch_size=chunk)` whose results may hold leaves with no
+    elements (a block's zero-width colour axis when the colour term is off): lax.map cannot
+    reassemble those from its batches, so they are left out of the map and rebuilt."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    one = jax.tree_util.tree_map(lambda x: x[0], xs)
+    shapes, out_def = jax.tree_util.tree_flatten(jax.eval_shape(fn, one))
+    empty = [int(np.prod(o.shape)) == 0 for o in shapes]
+
+    def kept(x):
+        return [y for y, e in zip(jax.tree_util.tree_leaves(fn(x)), empty) if not e]
+
+    it = iter(jax.lax.map(kept, xs, batch_size=chunk))
+    return jax.tree_util.tree_unflatten(out_def, [
+        jnp.zeros((n, *o.shape), o.dtype) if e else next(it) for o, e in zip(shapes, empty)])
+
+
 def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSettings,
                  chunk: int | None = None) -> gmr.LoopState:
     """Run b blocks' loops to the end, `resume_width(b)` blocks at a time: each block first
@@ -74,7 +91,7 @@ def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSetting
     if chunk is None or chunk >= b:
         states = jax.vmap(lambda f, k: start((f, k)))(frames, keys)
     else:
-        states = jax.lax.map(start, (frames, keys), batch_size=chunk)
+        states = map_in_chunks(start, (frames, keys), chunk)
     width = resume_width(b) if chunk is None else min(resume_width(b), chunk)
 
     def round_(st: gmr.LoopState) -> gmr.LoopState:
@@ -96,13 +113,20 @@ def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSetting
 def _best_of_starts(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSettings,
                     chunk: int | None) -> gmr.LoopState:
     """`solve_frames` from `settings.restarts` starts per block (keys split from each
-    block's own), keeping per block the loop that ends with the lowest objective (ties:
-    the first start)."""
+    block's own), keeping per block the loop that ends with the lowest objective (ties, to
+    a relative 1e-6: the first start)."""
     r, b = settings.restarts, keys.shape[0]
     starts = jax.vmap(lambda k: jax.random.split(k, r))(keys).reshape(b * r, -1)
     tiled = jax.tree_util.tree_map(lambda x: jnp.repeat(x, r, axis=0), frames)
-    states = solve_frames(tiled, starts, settings._replace(restarts=1), chunk)
-    best = jnp.argmin(states.previous.reshape(b, r), axis=1)
+    # `chunk` counts blocks, each with its r starts: the same schedule as the host
+    # driver's unchunked batches, so both give the same result
+    states = solve_frames(tiled, starts, settings._replace(restarts=1),
+                          None if chunk is None else chunk * r)
+    objective = states.previous.reshape(b, r)
+    lowest = objective.min(axis=1, keepdims=True)
+    # the first start within float rounding of the lowest: starts that tie (duplicates)
+    # must not be told apart by rounding, which differs between batchings
+    best = jnp.argmax(objective <= lowest + 1e-6 * jnp.abs(lowest), axis=1)
     return jax.tree_util.tree_map(lambda x: x[jnp.arange(b) * r + best], states)
 
 

@@ -64,9 +64,11 @@ class ReduceConfig:
         `functional.solve_frames`). Changes no result.
       restarts: starts per block: each block is solved from this many initialisations
         (`gmr.init`, k-means++ here; keys split from the block's own) and keeps the one
-        that ends with the lowest block objective. 1 (the default): one start, the earlier
-        results. More costs that many times the solver's work; on SH-3 the seed of one start moves a fraction's
-        cross-family mean by up to 0.7 dB (benchmarks/RESULTS.md, "Eighteenth session").
+        that ends with the lowest block objective. The default 4 costs about twice the
+        reduction's time of one start (1: the results before 2026-12-21) and gained
+        0.1-0.7 dB on most scene/fraction pairs on cameras of another family; one start's
+        seed moves SH-3's cross-family mean by up to 0.7 dB (benchmarks/RESULTS.md,
+        "Eighteenth session", "Nineteenth session").
       min_variance: absolute eigenvalue floor when turning covariances back into scales
         (the reference uses 1e-6, which swells small-unit scenes); a relative floor of
         1e-7 of the largest eigenvalue always applies.
@@ -131,7 +133,7 @@ class ReduceConfig:
     seed: int = 0
     batch_size: int = 256
     first_pass_iters: int = 12
-    restarts: int = 1
+    restarts: int = 4
     min_variance: float = 0.0
     min_weight: float = 1e-6
     shard: bool = True
@@ -192,12 +194,12 @@ class ReduceConfig:
     def reference(cls, **changes) -> "ReduceConfig":
         """The released code's recipe: frobenius cost with its exact barycentre (mean of
         covariances), depth 10, atol 1e-5, eigenvalue floor 1e-6, nearest-donor colour and
-        opacity, no pruning and no colour term."""
+        opacity, no pruning, no colour term and one start per block."""
         base = cls(gmr=gmr.GMRConfig(cost="frobenius", rtol=0.0, atol=1e-5, max_iters=100,
                                      init="random", stop_on_cycle=False),
                    partition=partition.PartitionConfig(depth=10, axis="cycle"),
                    colour="nearest", opacity="nearest", min_variance=1e-6, prune=0.0,
-                   colour_choice=(), prune_choice=(), opacity_choice=())
+                   colour_choice=(), prune_choice=(), opacity_choice=(), restarts=1)
         return dataclasses.replace(base, **changes)
 
     @property

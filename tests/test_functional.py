@@ -162,7 +162,7 @@ def test_restarts_keep_each_blocks_lowest_objective():
     x = rng.normal(size=(b, s, 3)).astype(np.float32)
     covs = np.tile(np.eye(3, dtype=np.float32) * 0.05, (b, s, 1, 1))
     w = rng.uniform(0.1, 1.0, (b, s)).astype(np.float32)
-    base = CONFIG.solve_settings
+    base = CONFIG.solve_settings._replace(restarts=1)
     config = base.gmr
     frames = jax.vmap(lambda *a: gj.gmr.block_frame(*a, m, config))(
         x, covs, w, jnp.ones((b, s), bool), jnp.full((b,), m, jnp.int32))
@@ -186,3 +186,21 @@ def test_restarts_are_validated_and_keep_the_count():
             gj.ReduceConfig(restarts=bad)
     out, _ = gj.reduce(load(SH3), count=COUNT, config=dataclasses.replace(CONFIG, restarts=2))
     assert out.count == COUNT
+
+
+def test_map_in_chunks_takes_leaves_with_no_elements():
+    """Chunked like lax.map, but a zero-width leaf (the colour axis with the colour term
+    off) among the results does not break the batching (plain lax.map raises
+    ZeroDivisionError there); equals vmap."""
+    x = np.arange(30, dtype=np.float32).reshape(10, 3)
+    xs = {"x": x, "colours": np.zeros((10, 4, 0), np.float32)}
+
+    def fn(block):
+        return {"sum": block["x"].sum() + block["colours"].sum(), "none": block["colours"] * 2,
+                "sq": block["x"] ** 2}
+
+    got = functional.map_in_chunks(fn, xs, 4)  # 10 blocks in chunks of 4: a remainder
+    want = jax.vmap(fn)(xs)
+    assert got["none"].shape == (10, 4, 0)
+    np.testing.assert_array_equal(np.asarray(got["sum"]), x.sum(1))
+    np.testing.assert_array_equal(np.asarray(got["sq"]), np.asarray(want["sq"]))

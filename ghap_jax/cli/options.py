@@ -85,6 +85,9 @@ OPTIONS: tuple[Option, ...] = (
                                                                        "farthest")),
     Option("--seed", "seed", "GHAP initialisation, random baseline subset, significance orbit "
            "rig", int, methods=METHODS),
+    Option("--restarts", "restarts", "solve every block from this many k-means++ starts "
+           "and keep the lowest objective (default 4; 1 is about twice as fast and "
+           "0.1-0.7 dB worse on most scenes)", positive_int),
     Option("--appearance", "colour", "blend (default): opacity-weighted colour, graded "
            "opacity (see --opacity); nearest: copy the donor's (the reference)",
            choices=("nearest", "blend"), fields=_appearance),
