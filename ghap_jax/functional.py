@@ -110,6 +110,14 @@ def solve_frames(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSetting
     return jax.lax.while_loop(lambda st: jnp.any(_unfinished(st, config)), round_, states)
 
 
+def first_lowest(objective: jax.Array, rtol: float = 1e-6) -> jax.Array:
+    """(b,) index of the first entry of each row of a (b, r) array within `rtol` (relative)
+    of the row's lowest: starts that tie (duplicate Gaussians) must not be told apart by
+    float rounding, which differs between batchings."""
+    lowest = objective.min(axis=1, keepdims=True)
+    return jnp.argmax(objective <= lowest + rtol * jnp.abs(lowest), axis=1)
+
+
 def _best_of_starts(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSettings,
                     chunk: int | None) -> gmr.LoopState:
     """`solve_frames` from `settings.restarts` starts per block (keys split from each
@@ -122,11 +130,7 @@ def _best_of_starts(frames: gmr.BlockFrame, keys: jax.Array, settings: SolveSett
     # driver's unchunked batches, so both give the same result
     states = solve_frames(tiled, starts, settings._replace(restarts=1),
                           None if chunk is None else chunk * r)
-    objective = states.previous.reshape(b, r)
-    lowest = objective.min(axis=1, keepdims=True)
-    # the first start within float rounding of the lowest: starts that tie (duplicates)
-    # must not be told apart by rounding, which differs between batchings
-    best = jnp.argmax(objective <= lowest + 1e-6 * jnp.abs(lowest), axis=1)
+    best = first_lowest(states.previous.reshape(b, r))
     return jax.tree_util.tree_map(lambda x: x[jnp.arange(b) * r + best], states)
 
 

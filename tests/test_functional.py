@@ -204,3 +204,14 @@ def test_map_in_chunks_takes_leaves_with_no_elements():
     assert got["none"].shape == (10, 4, 0)
     np.testing.assert_array_equal(np.asarray(got["sum"]), x.sum(1))
     np.testing.assert_array_equal(np.asarray(got["sq"]), np.asarray(want["sq"]))
+
+
+def test_first_lowest_takes_the_first_start_within_rounding():
+    objective = jnp.array([[1.0, 1.0 + 1e-8, 0.5],     # a clear lowest: the last
+                           [2.0, 2.0 * (1 - 1e-7), 3.0],  # a tie within 1e-6: the first
+                           [4.0, 3.0, 3.0],            # an exact tie: the first of them
+                           [0.0, 0.0, 1.0]])           # zero objectives tie exactly
+    np.testing.assert_array_equal(np.asarray(functional.first_lowest(objective)), [2, 0, 1, 0])
+    # a gap larger than the tolerance is not a tie
+    np.testing.assert_array_equal(np.asarray(functional.first_lowest(
+        jnp.array([[2.0, 2.0 * (1 - 1e-4)]]))), [1])
