@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import pickle
@@ -145,7 +146,7 @@ def _rig_key(kind: str, resolution: int) -> str:
 
 def scene_data(scene_name: str, kind: str, args) -> dict:
     """The reduced scene, the teacher views and the reduced scene's scores (cached)."""
-    from ghap_jax import rigs
+    from ghap_jax import refine, rigs
     from ghap_jax.cameras import orbit_cameras
     from ghap_jax.io import read_scene
     from ghap_jax.driver import reduce
@@ -154,9 +155,7 @@ def scene_data(scene_name: str, kind: str, args) -> dict:
 
     dilated = RenderConfig(dilation=args.dilation)
     res = args.resolution
-
-    def teacher_rig_views(scene, rig):
-        return teacher_rigs_views(scene, [rig], config=dilated)[0]
+    teacher_rig_views = functools.partial(refine.teacher_rig_views, config=dilated)
 
     def cross_views(scene, per_cell, seed):
         """Every cell of the cross-family rig drawn with `seed`, as one list of views."""
