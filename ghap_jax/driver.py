@@ -309,13 +309,20 @@ def _offset(progress: Progress | None, views: int, before: int, total: int
     return lambda done, _: progress(views + before + done, views + total)
 
 
+def pass_runs(n: int, count: int, config: ReduceConfig) -> bool:
+    """Whether a reduction of n Gaussians to `count` runs the pruning pass (and with it
+    the choices) when no partition is given: `config.prune` > 0, something to drop, and
+    at most `visibility.PRUNE_MAX_GAUSSIANS` Gaussians."""
+    return config.prune > 0 and count < n <= visibility.PRUNE_MAX_GAUSSIANS
+
+
 def measure(source: Source, count: int, config: ReduceConfig, progress: Progress | None,
             seconds: dict, cameras: Sequence[Camera] | None = None) -> _Pass | None:
     """The pruning pass (`ReduceConfig.prune`) over `cameras` (None: the data-free orbit
     rig) and, when there is a choice, the full scene's renders that rank the candidates
     (see `_solve_choosing`); None when the pass does not run."""
     n = source.count
-    if config.prune <= 0 or count >= n or n > visibility.PRUNE_MAX_GAUSSIANS:
+    if not pass_runs(n, count, config):
         return None
     t = time.perf_counter()
     scene = source.scene if isinstance(source, MemorySource) else source.rows(np.arange(n))

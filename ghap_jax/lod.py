@@ -2,7 +2,9 @@
 
 Level 0 is the most detailed. Each level is `reduce` of the full scene to its fraction
 ("full", the default: measured to look better, see benchmarks/RESULTS.md) or of the previous level
-("chain"). With the full scene as source, one KD partition of it serves every level.
+("chain"). With the full scene as source, one KD partition of it serves every level that
+the pruning pass does not run for (`driver.pass_runs`; the pass needs its own partition of
+the Gaussians it keeps).
 `lod_report` scores every level against the full scene's renders, and
 `ghap_jax.io.lod.write_lod` writes the chain as PlayCanvas streamed SOG.
 """
@@ -15,7 +17,8 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from ghap_jax.driver import ReduceInfo, kd_partition, reduce
+from ghap_jax.driver import ReduceInfo, kd_partition, pass_runs, reduce
+from ghap_jax.partition import Blocks
 from ghap_jax.plan import ReduceConfig
 from ghap_jax.scene import Scene
 
@@ -71,22 +74,30 @@ def lod_levels(scene: Scene, config: LodConfig = LodConfig()) -> list[LodLevel]:
     """
     levels: list[LodLevel] = []
     previous, shared = scene, None
-    if config.source == "full" and any(level_count(scene.count, f) < scene.count
-                                       for f in config.fractions):
-        part = config.reduce.partition
-        shared = kd_partition(np.asarray(scene.means), part.resolve_depth(scene.count),
-                              part.axis)
     for fraction in config.fractions:
         count = level_count(scene.count, fraction)
         source = scene if config.source == "full" else previous
         t0 = time.perf_counter()
         if count >= source.count:
             reduced, info = source, None
-        else:  # a chain's levels are new scenes: each gets its own partition
-            reduced, info = reduce(source, count=count, config=config.reduce, blocks=shared)
+        else:
+            blocks = None  # a chain's levels are new scenes: each gets its own partition
+            # A given partition turns the pruning pass (and the choices) off, so only
+            # levels without the pass share one partition of the full scene.
+            if config.source == "full" and not pass_runs(scene.count, count, config.reduce):
+                if shared is None:
+                    shared = _partition(scene, config.reduce)
+                blocks = shared
+            reduced, info = reduce(source, count=count, config=config.reduce, blocks=blocks)
         levels.append(LodLevel(reduced, fraction, info, time.perf_counter() - t0))
         previous = reduced
     return levels
+
+
+def _partition(scene: Scene, config: ReduceConfig) -> Blocks:
+    """The KD partition `reduce` would build for the whole of `scene`."""
+    part = config.partition
+    return kd_partition(np.asarray(scene.means), part.resolve_depth(scene.count), part.axis)
 
 
 def lod_report(full: Scene, levels: Sequence[Scene], sizes: Sequence[int] = (256, 512),

@@ -13,6 +13,7 @@ from conftest import SH3, load
 from ghap_jax.io import SceneFormatError
 from ghap_jax.io.lod import LodLayout, write_lod
 from ghap_jax.io.sog import decode_sog
+from ghap_jax import ReduceConfig
 from ghap_jax.lod import LodConfig, lod_levels
 from ghap_jax.scene import take
 from test_sog import _subset
@@ -107,7 +108,13 @@ def test_lod_levels_counts_and_sources(monkeypatch):
     scene = _subset(load(SH3), 1200, seed=2)
     full = lod_levels(scene, LodConfig((1.0, 0.5, 0.25), "full"))
     assert [c[:2] for c in calls] == [(1200, 600), (1200, 300)]
-    shared = calls[0][2]  # one KD partition of the full scene, passed to every level
+    # with the pruning pass (the default) each level partitions what it keeps itself:
+    # a given partition would turn the pass off
+    assert all(c[2] is None for c in calls)
+    calls.clear()
+    full = lod_levels(scene, LodConfig((1.0, 0.5, 0.25), "full", ReduceConfig(prune=0.0)))
+    assert [c[:2] for c in calls] == [(1200, 600), (1200, 300)]
+    shared = calls[0][2]  # without it, one KD partition of the full scene serves every level
     assert shared is not None and calls[1][2] is shared
     covered = np.sort(np.asarray(shared.index)[np.asarray(shared.mask)])
     np.testing.assert_array_equal(covered, np.arange(1200))
