@@ -2,13 +2,14 @@
 
     python benchmarks/bench_scale.py                       # 1M, 3M, 10M and in-memory 1M
     python benchmarks/bench_scale.py --sizes 1000000 --memory 1000000
+    python benchmarks/bench_scale.py --sizes 1000000 --memory --preset fast
 
 Each scene is made of children of the biker's Gaussians (benchmarks/synthetic.py) and
 written to a binary .ply under a temporary folder (default: the system's, never the
 repository) piece by piece, so the generator never holds the scene. Every reduction to
 10% runs in its own subprocess: its wall time is split into the validation pass over the
-file ("read"), the KD partition, the solver, the appearance ("assemble") and the output
-("write"); its peak RSS is the child's own `ru_maxrss` (os.wait4). Compilation happens
+file ("read"), the pruning pass, the KD partition, the solver, the choices' renders
+("choose"), the appearance ("assemble") and the output ("write"); its peak RSS is the child's own `ru_maxrss` (os.wait4). Compilation happens
 inside the first call of each process and is included (a fresh process is what a user
 runs). The in-memory path (`read_scene` + `reduce` + `write_ply`) runs on the same file
 for comparison, and its output is compared byte for byte with the streamed one.
@@ -51,23 +52,27 @@ def generate(n: int, path: Path) -> float:
     return time.perf_counter() - t0
 
 
-def worker(mode: str, src: Path, out: Path) -> dict:
-    """Two reductions in this process, 'stream' (reduce_file) or 'memory': the first
-    compiles, the second is timed warm (same shapes, no compilation)."""
-    first = _reduce_once(mode, src, out)
+def worker(mode: str, src: Path, out: Path, preset: str = "default") -> dict:
+    """Two reductions in this process, 'stream' (reduce_file) or 'memory', with the
+    `ReduceConfig` of `preset` ("default" or "fast"): the first compiles, the second is
+    timed warm (same shapes, no compilation)."""
+    from ghap_jax import ReduceConfig
+
+    config = ReduceConfig.fast() if preset == "fast" else ReduceConfig()
+    first = _reduce_once(mode, src, out, config)
     out.unlink()
     t0 = time.perf_counter()
-    warm = _reduce_once(mode, src, out)
+    warm = _reduce_once(mode, src, out, config)
     warm["first_s"] = first["seconds"]["total"]
     warm["wall_s"] = time.perf_counter() - t0
     return warm
 
 
-def _reduce_once(mode: str, src: Path, out: Path) -> dict:
+def _reduce_once(mode: str, src: Path, out: Path, config) -> dict:
     from ghap_jax import reduce_file
 
     if mode == "stream":
-        result = reduce_file(src, out, ratio=RATIO)
+        result = reduce_file(src, out, ratio=RATIO, config=config)
         assert result.streamed
         info = result.reduce
         seconds = dict(info.seconds)
@@ -78,7 +83,7 @@ def _reduce_once(mode: str, src: Path, out: Path) -> dict:
         t0 = time.perf_counter()
         scene = read_scene(src)
         t_read = time.perf_counter() - t0
-        reduced, info = reduce(scene, ratio=RATIO)
+        reduced, info = reduce(scene, ratio=RATIO, config=config)
         t1 = time.perf_counter()
         write_ply(reduced, out)
         seconds = {**info.seconds, "read": t_read, "write": time.perf_counter() - t1,
@@ -88,9 +93,9 @@ def _reduce_once(mode: str, src: Path, out: Path) -> dict:
             "seconds": seconds, "objective": info.objective}
 
 
-def run_worker(mode: str, src: Path, out: Path) -> dict:
+def run_worker(mode: str, src: Path, out: Path, preset: str) -> dict:
     """`worker` in a fresh process, pinned where this one is; adds its peak RSS (MB)."""
-    cmd = [sys.executable, __file__, "--worker", mode, str(src), str(out)]
+    cmd = [sys.executable, __file__, "--worker", mode, str(src), str(out), "--preset", preset]
     env = {**os.environ, "GHAP_JAX_CACHE": "off"}
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, env=env, text=True)
@@ -104,19 +109,20 @@ def run_worker(mode: str, src: Path, out: Path) -> dict:
             "peak_rss_mb": usage.ru_maxrss / 1024.0}
 
 
-STAGES = ("read", "partition", "solve", "assemble", "write")
+STAGES = ("read", "prune", "partition", "solve", "choose", "assemble", "write")
 
 
 def render(rows: list[dict], header: str, notes: list[str]) -> str:
     lines = ["## Out-of-core reduction at scale (issue 6): `benchmarks/bench_scale.py`", "",
              header, "",
              ("| n | path | file MB | out | depth / block | first call s | warm s (read / "
-              "partition / solve / assemble / write) | warm s per M Gaussians | iters | "
+              "prune / partition / solve / choose / assemble / write) | warm s per M "
+              "Gaussians | iters | "
               "peak RSS MB |"),
              "|" + "---|" * 10]
     for r in rows:
         st = r["seconds"]
-        split = " / ".join(f"{st[k]:.2f}" for k in STAGES)
+        split = " / ".join(f"{st.get(k, 0.0):.2f}" for k in STAGES)
         lines.append(
             f"| {r['n']:,} | {r['mode']} | {r['file_mb']:.0f} | {r['out']:,} | "
             f"{r['depth']} / {r['block']} | {r['first_s']:.1f} | **{st['total']:.2f}** "
@@ -135,10 +141,12 @@ def main() -> None:
     parser.add_argument("--tmp", type=Path, default=None, help="folder for the scene files")
     parser.add_argument("--note", action="append", default=[], help="a line for RESULTS.md")
     parser.add_argument("--out", type=Path, default=HERE / "RESULTS.md")
+    parser.add_argument("--preset", choices=("default", "fast"), default="default",
+                        help="the reduction's settings (`ReduceConfig()` or `.fast()`)")
     args = parser.parse_args()
     if args.worker:
         mode, src, out = args.worker
-        print(json.dumps(worker(mode, Path(src), Path(out))))
+        print(json.dumps(worker(mode, Path(src), Path(out), args.preset)))
         return
     started = time.strftime("%Y-%m-%d %H:%M")
     header_machine = machine()
@@ -153,7 +161,7 @@ def main() -> None:
             outs = {}
             for mode in modes:
                 outs[mode] = Path(tmp) / f"out_{mode}_{n}.ply"
-                row = {**run_worker(mode, src, outs[mode]), "file_mb": file_mb}
+                row = {**run_worker(mode, src, outs[mode], args.preset), "file_mb": file_mb}
                 print(json.dumps(row), flush=True)
                 rows.append(row)
             if "memory" in outs:
@@ -165,7 +173,7 @@ def main() -> None:
                 path.unlink()
     header = (f"Machine: {header_machine}. Measured {started} to "
               f"{time.strftime('%H:%M')}. Every row is a fresh process (persistent "
-              "compilation cache off) reducing the file to 10% with the default settings "
+              f"compilation cache off) reducing the file to 10% with the {args.preset} settings "
               "twice: 'first call' includes compilation, 'warm' is the second run (same "
               "shapes) split by stage; peak RSS is that process's own ru_maxrss over both. "
               "Scenes are children of the biker's Gaussians (benchmarks/synthetic.py), "

@@ -251,6 +251,8 @@ def run(source: Source, sink: Sink, *, ratio: float | None = None, count: int | 
     """
     seconds = dict(partition=0.0, solve=0.0, assemble=0.0)
     t0 = time.perf_counter()
+    if source.count > config.choice_max_gaussians:
+        config = config.without_choices()
     depth = None if blocks is None else int(np.log2(blocks.index.shape[0]))
     plan = make_plan(source.count, config, ratio=ratio, count=count, allocation=allocation,
                      depth=depth)

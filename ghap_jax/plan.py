@@ -120,6 +120,12 @@ class ReduceConfig:
       choice_views: the held-out rig of the share's choice: this many data-free cameras
         of `prune_size`^2 px from `rigs.sample_rig` (close-ups to the whole scene,
         `visibility.choice_cameras`); with given cameras both choices score on those.
+      choice_max_gaussians: the choices above (`prune_choice`, `colour_choice`,
+        `opacity_choice`) are made for scenes of at most this many Gaussians; a larger
+        scene solves one candidate (`without_choices`). The choices' solves and renders
+        grow with the scene: on one core the default reduced 1M Gaussians in 2.8 min and
+        3M in 9.1 min with them, 10M (above `visibility.PRUNE_MAX_GAUSSIANS`, no pass) in
+        1.6 min (benchmarks/RESULTS.md, "Twentieth session").
       shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
         XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
@@ -145,6 +151,7 @@ class ReduceConfig:
     prune_choice: tuple[float, ...] = (0.02, 0.05)
     choice_views: int = 16
     opacity_choice: tuple[str, ...] = ("graded", "ink")
+    choice_max_gaussians: int = 1 << 20
 
     def __post_init__(self) -> None:
         if self.colour not in ("nearest", "blend"):
@@ -184,6 +191,10 @@ class ReduceConfig:
             raise ValueError(f"opacity={self.opacity!r} would be ignored: opacity_choice "
                              f"{self.opacity_choice} chooses the rule (its first is the "
                              f"default); pass opacity_choice=() to fix it")
+        if int(self.choice_max_gaussians) != self.choice_max_gaussians \
+                or self.choice_max_gaussians < 0:
+            raise ValueError(f"choice_max_gaussians must be an integer >= 0, got "
+                             f"{self.choice_max_gaussians}")
         if self.choice_views < 1:
             raise ValueError(f"choice_views must be positive, got {self.choice_views}")
         if self.prune_views < 1 or self.prune_size < 8:
@@ -201,6 +212,23 @@ class ReduceConfig:
                    colour="nearest", opacity="nearest", min_variance=1e-6, prune=0.0,
                    colour_choice=(), prune_choice=(), opacity_choice=(), restarts=1)
         return dataclasses.replace(base, **changes)
+
+    @classmethod
+    def fast(cls, **changes) -> "ReduceConfig":
+        """The default's recipe with one solve of one start per block: its one candidate
+        (`without_choices`: the pruning pass at the share 0.02, the colour weight 0.25
+        and the graded opacity, fixed) instead of four candidates of four starts each.
+        README.md ("Performance") gives its time and quality against the default."""
+        return dataclasses.replace(cls(restarts=1).without_choices(), **changes)
+
+    def without_choices(self) -> "ReduceConfig":
+        """This config with one candidate instead of the choices: the pruning share
+        `prune`, the largest of `colour_weights` (the colour term on: it keeps sharp
+        colour edges and costs smooth scenes less than it gains there, see README.md) and
+        the rule `opacity`."""
+        gmr_config = dataclasses.replace(self.gmr, colour_weight=max(self.colour_weights))
+        return dataclasses.replace(self, gmr=gmr_config, prune_choice=(), colour_choice=(),
+                                   opacity_choice=())
 
     @property
     def prune_fractions(self) -> tuple[float, ...]:

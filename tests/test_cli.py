@@ -84,6 +84,23 @@ def test_reduce_prune_option(tmp_path, capsys):
     assert not (tmp_path / "bad.ply").exists()
 
 
+def test_reduce_fast_preset_solves_one_fixed_candidate(tmp_path, capsys):
+    from ghap_jax import ReduceConfig, reduce
+
+    out = tmp_path / "fast.ply"
+    assert run("reduce", SH3, out, "--ratio", 0.1, "--json", "--preset", "fast") == 0
+    report = json.loads(capsys.readouterr().out)
+    assert (report["prune"], report["colour_weight"], report["opacity"]) == (0.02, 0.25,
+                                                                            "graded")
+    assert report["prune_choice"] == report["opacity_choice"] == report["choice"] == []
+    assert 0 < report["pruned"] < 9_080 - 908  # the pass still runs, at the fixed share
+    expected, _ = reduce(read_scene(SH3), ratio=0.1, config=ReduceConfig.fast())
+    got = read_scene(out)
+    np.testing.assert_allclose(got.means, expected.means, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(got.opacity_logits, expected.opacity_logits, rtol=1e-5,
+                               atol=1e-5)
+
+
 def test_reduce_human_output(tmp_path, capsys):
     assert run("reduce", SH3, tmp_path / "o.ply", "--count", 500, "--block-size", 64,
                "--prune", 0) == 0

@@ -63,6 +63,19 @@ def test_appearance_and_opacity_by_hand():
     assert (both.colour, both.opacity) == ("nearest", "ink")  # --opacity overrides
 
 
+def test_fast_preset_is_one_candidate_of_one_start():
+    fast = options.reduce_config(_parse("--preset", "fast"))
+    assert fast == ReduceConfig.fast() and fast.restarts == 1
+    # one pruning share, colour weight and opacity rule: one solve, nothing to choose
+    assert (fast.prune_fractions, fast.colour_weights, fast.opacity_rules) == (
+        (0.02,), (0.25,), ("graded",))
+    default = ReduceConfig()
+    assert 0.02 in default.prune_fractions and 0.25 in default.colour_weights
+    assert fast.opacity == default.opacity and fast.gmr.cost == default.gmr.cost
+    more = options.reduce_config(_parse("--preset", "fast", "--restarts", 3, "--prune", 0.05))
+    assert (more.restarts, more.prune_fractions, more.colour_weights) == (3, (0.05,), (0.25,))
+
+
 def test_block_size_overrides_the_reference_depth():
     reference = options.reduce_config(_parse("--preset", "reference"))
     assert reference == ReduceConfig.reference() and reference.partition.depth == 10

@@ -252,6 +252,35 @@ def test_the_choices_keep_the_candidate_that_renders_closest(sh3, monkeypatch):
     assert all(d <= e for (d, _), (e, _) in zip(seen, seen[1:]))
 
 
+def test_scenes_above_the_choice_cap_solve_one_candidate(sh3):
+    """Above `choice_max_gaussians` the reduction is its config's `without_choices`: the
+    pass at `prune`, the largest colour weight, the rule `opacity`; at the cap, it
+    chooses."""
+    config = dataclasses.replace(gj.ReduceConfig(), prune_views=4, prune_size=64,
+                                 choice_views=4)
+    single = config.without_choices()
+    assert (single.prune_fractions, single.colour_weights, single.opacity_rules) == (
+        (0.02,), (0.25,), ("graded",))
+    assert (single.restarts, single.prune_views) == (config.restarts, 4)
+    given = dataclasses.replace(config, colour_choice=(), prune=0.05, prune_choice=(),
+                                opacity_choice=())
+    assert given.without_choices() == given  # nothing left to fix
+    fixed, fixed_info = gj.reduce(sh3, count=900, config=single)
+    capped, info = gj.reduce(sh3, count=900, config=dataclasses.replace(
+        config, choice_max_gaussians=sh3.count - 1))
+    assert info.choice == fixed_info.choice == () and "choose" not in info.seconds
+    assert (info.prune, info.colour_weight, info.opacity) == (0.02, 0.25, "graded")
+    assert info.pruned == fixed_info.pruned > 0
+    for x, y in zip(capped.__dict__.values(), fixed.__dict__.values()):
+        if not isinstance(x, dict):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _, chosen = gj.reduce(sh3, count=900, config=dataclasses.replace(
+        config, choice_max_gaussians=sh3.count))
+    assert len(chosen.choice) == 8
+    with pytest.raises(ValueError, match="choice_max_gaussians"):
+        gj.ReduceConfig(choice_max_gaussians=-1)
+
+
 def test_shares_that_drop_the_same_gaussians_are_solved_once(sh3):
     """Near the input count the floor (keep the target count) caps both shares at the
     same drop set: one candidate per colour weight, not two."""

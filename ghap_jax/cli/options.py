@@ -119,9 +119,15 @@ OPTIONS: tuple[Option, ...] = (
            "renders closer to the input on the pruning pass's views; given, that weight "
            "alone)", float,
            fields=lambda v: {"gmr.colour_weight": v, "colour_choice": ()}),
-    Option("--preset", "", "default, or reference: the released code's recipe (depth 10, "
+    Option("--choice-max", "choice_max_gaussians", "the pruning share, colour weight and "
+           "opacity rule are chosen (four solves and their renders) for scenes of at most "
+           "this many Gaussians (default 1048576); a larger one gets the fixed candidate of "
+           "--preset fast, solved from --restarts starts", int),
+    Option("--preset", "", "default; fast: one solve of one start per block (the "
+           "pruning share, colour weight and opacity rule fixed, not chosen: several times "
+           "faster, a little worse); reference: the released code's recipe (depth 10, "
            "atol 1e-5, mean covariance, nearest-donor appearance)",
-           choices=("default", "reference")),
+           choices=("default", "fast", "reference")),
 )
 
 
@@ -190,7 +196,8 @@ def reduce_config(args: argparse.Namespace):
 
     _refuse_inapplicable(args)
     if args.method == "ghap":
-        base = ReduceConfig.reference() if args.preset == "reference" else ReduceConfig()
+        base = {"reference": ReduceConfig.reference,
+                "fast": ReduceConfig.fast}.get(args.preset, ReduceConfig)()
     else:
         base = BaselineConfig(method=args.method.replace("-", "_"))
     changes: dict[str, Any] = {}
