@@ -65,7 +65,7 @@ def test_appearance_and_opacity_by_hand():
 
 def test_fast_preset_is_one_candidate_of_one_start():
     fast = options.reduce_config(_parse("--preset", "fast"))
-    assert fast == ReduceConfig.fast() and fast.restarts == 1
+    assert fast == ReduceConfig.fast() and (fast.restarts, fast.prune_size) == (1, 128)
     # one pruning share, colour weight and opacity rule: one solve, nothing to choose
     assert (fast.prune_fractions, fast.colour_weights, fast.opacity_rules) == (
         (0.02,), (0.25,), ("graded",))
