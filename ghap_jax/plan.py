@@ -119,7 +119,7 @@ class ReduceConfig:
         `prune_size` px on their longer side instead. 256 (128 before 2026-12-22): the
         choices then see the detail that 256-512 px views show; it met part 3 of issue
         10 on all three of its rigs (SH-3 at 5% on the 12-view rig 29.11 -> 29.89 dB,
-        against adaptive's 29.70), gained the biker 0.03-0.31 dB and cost the donut up
+        against adaptive's 29.70), gained the biker 0.03-0.28 dB and cost the donut up
         to 0.62 dB at 10-20% (still ahead of splat-transform), for about 10 s more on the
         biker (benchmarks/RESULTS.md, "Twentieth session").
       choice_views: the held-out rig of the share's choice: this many data-free cameras
