@@ -120,7 +120,7 @@ class ReduceConfig:
         choices then see the detail that 256-512 px views show; it met part 3 of issue
         10 on all three of its rigs (SH-3 at 5% on the 12-view rig 29.11 -> 29.89 dB,
         against adaptive's 29.70), gained the biker 0.03-0.28 dB and cost the donut up
-        to 0.62 dB at 10-20% (still ahead of splat-transform), for about 10 s more on the
+        to 0.74 dB at 10-20% (still ahead of splat-transform), for about 10 s more on the
         biker (benchmarks/RESULTS.md, "Twentieth session").
       choice_views: the held-out rig of the share's choice: this many data-free cameras
         of `prune_size`^2 px from `rigs.sample_rig` (close-ups to the whole scene,
@@ -128,9 +128,10 @@ class ReduceConfig:
       choice_max_gaussians: the choices above (`prune_choice`, `colour_choice`,
         `opacity_choice`) are made for scenes of at most this many Gaussians; a larger
         scene solves one candidate (`without_choices`). The choices' solves and renders
-        grow with the scene: on one core the default reduced 1M Gaussians in 2.8 min and
-        3M in 9.1 min with them, 10M (above `visibility.PRUNE_MAX_GAUSSIANS`, no pass) in
-        1.6 min (benchmarks/RESULTS.md, "Twentieth session").
+        grow with the scene: on one core the default reduced 1M Gaussians in 3.2 min with
+        them and 3M in 9.1 min (pass at 128²) or 3.4 min with one candidate, 10M (above
+        `visibility.PRUNE_MAX_GAUSSIANS`, no pass) in 1.6 min (benchmarks/RESULTS.md,
+        bench_scale Run 3).
       shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
         XLA_FLAGS=--xla_force_host_platform_device_count=N); changes no result.
     """
