@@ -116,20 +116,18 @@ class ReduceConfig:
         always `opacity`. "nearest" cannot be chosen.
       prune_views, prune_size: the contribution pass's orbit rig; given cameras
         (`driver.run(prune_cameras=...)`, `compact --cameras`) are shrunk to at most
-        `prune_size` px on their longer side instead. 256 (128 before 2026-12-22): the
-        choices then see the detail that 256-512 px views show; it met part 3 of issue
-        10 on all three of its rigs (SH-3 at 5% on the 12-view rig 29.11 -> 29.89 dB,
-        against adaptive's 29.70), gained the biker 0.03-0.28 dB and cost the donut up
-        to 0.74 dB at 10-20% (still ahead of splat-transform), for about 10 s more on the
-        biker (benchmarks/RESULTS.md, "Twentieth session").
+        `prune_size` px on their longer side instead. 256 was tried (2026-12-22): it
+        met part 3 of issue 10 on all three rigs of `bench_vs_splat` but cost `compact`'s
+        cross-family mean 0.66 dB on the donut and 0.15 dB on the biker, and the donut's
+        reduction 0.2-0.74 dB (benchmarks/RESULTS.md, "Twentieth session"); not kept.
       choice_views: the held-out rig of the share's choice: this many data-free cameras
         of `prune_size`^2 px from `rigs.sample_rig` (close-ups to the whole scene,
         `visibility.choice_cameras`); with given cameras both choices score on those.
       choice_max_gaussians: the choices above (`prune_choice`, `colour_choice`,
         `opacity_choice`) are made for scenes of at most this many Gaussians; a larger
         scene solves one candidate (`without_choices`). The choices' solves and renders
-        grow with the scene: on one core the default reduced 1M Gaussians in 3.2 min with
-        them and 3M in 9.1 min (pass at 128²) or 3.4 min with one candidate, 10M (above
+        grow with the scene: on one core the default reduced 1M Gaussians in 2.8 min with
+        them and 3M in 9.1 min, or 2.5 min with one candidate; 10M (above
         `visibility.PRUNE_MAX_GAUSSIANS`, no pass) in 1.6 min (benchmarks/RESULTS.md,
         bench_scale Run 3).
       shard: split each batch of blocks over all devices (GPUs, or CPU devices made with
@@ -152,7 +150,7 @@ class ReduceConfig:
     allocation: Literal["size", "error"] = "size"
     prune: float = 0.02
     prune_views: int = 16
-    prune_size: int = 256
+    prune_size: int = 128
     colour_choice: tuple[float, ...] = (0.0, 0.25)
     prune_choice: tuple[float, ...] = (0.02, 0.05)
     choice_views: int = 16
@@ -223,11 +221,9 @@ class ReduceConfig:
     def fast(cls, **changes) -> "ReduceConfig":
         """The default's recipe with one solve of one start per block: its one candidate
         (`without_choices`: the pruning pass at the share 0.02, the colour weight 0.25
-        and the graded opacity, fixed) instead of four candidates of four starts each,
-        and the pass's views at 128 px (about half its time). README.md ("Performance")
-        gives its time and quality against the default."""
-        return dataclasses.replace(cls(restarts=1, prune_size=128).without_choices(),
-                                   **changes)
+        and the graded opacity, fixed) instead of four candidates of four starts each.
+        README.md ("Performance") gives its time and quality against the default."""
+        return dataclasses.replace(cls(restarts=1).without_choices(), **changes)
 
     def without_choices(self) -> "ReduceConfig":
         """This config with one candidate instead of the choices: the pruning share
